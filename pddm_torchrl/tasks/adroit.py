@@ -1,0 +1,52 @@
+"""The 24-DoF Adroit hand (Shadow Hand kinematics, V. Kumar) from gymnasium-robotics.
+
+The model files are read from the installed ``gymnasium-robotics`` package (located without
+importing it, which would register Gymnasium environments), never copied into this project.
+Task scenes start from the package's ``adroit_pen.xml`` scene with its pen (``Object``),
+its goal pen (``target``) and their site removed, and add their own bodies with
+``mujoco.MjSpec``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import mujoco
+
+#: The hand's 24 joints in model order; each has a position actuator named ``A_<joint>``.
+HAND_JOINTS = (
+    "WRJ1", "WRJ0",
+    "FFJ3", "FFJ2", "FFJ1", "FFJ0",
+    "MFJ3", "MFJ2", "MFJ1", "MFJ0",
+    "RFJ3", "RFJ2", "RFJ1", "RFJ0",
+    "LFJ4", "LFJ3", "LFJ2", "LFJ1", "LFJ0",
+    "THJ4", "THJ3", "THJ2", "THJ1", "THJ0",
+)  # fmt: skip
+
+
+def adroit_asset_dir() -> pathlib.Path:
+    """The ``adroit_hand`` asset folder of the installed gymnasium-robotics package."""
+    found = importlib.util.find_spec("gymnasium_robotics")
+    if found is None or not found.submodule_search_locations:
+        raise ImportError(
+            "gymnasium-robotics is not installed; it provides the Adroit hand model "
+            "(pip install gymnasium-robotics)."
+        )
+    folder = pathlib.Path(found.submodule_search_locations[0]) / "envs/assets/adroit_hand"
+    if not (folder / "adroit_pen.xml").is_file():
+        raise FileNotFoundError(f"No adroit_pen.xml in {folder}: unexpected gymnasium-robotics.")
+    return folder
+
+
+def hand_scene_spec() -> mujoco.MjSpec:
+    """The Adroit hand on its forearm with the table, lights and cameras, and no object.
+
+    The palm faces up; the pen scene placed its object at about ``(0, -0.2, 0.25)`` (world
+    frame), just above the palm. Compile it after adding task bodies.
+    """
+    spec = mujoco.MjSpec.from_file(str(adroit_asset_dir() / "adroit_pen.xml"))
+    for name in ("Object", "target"):
+        spec.delete(spec.body(name))
+    spec.delete(spec.site("eps_ball"))
+    return spec
