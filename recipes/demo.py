@@ -1,0 +1,53 @@
+"""Scripted rollout of every task, each written to an mp4: the README's main command for now.
+
+Each task runs one short episode with smooth random actions (a sum of slow sines per
+actuator) and is rendered from camera 0; the videos land in ``--out`` (``videos/``).
+
+Usage::
+
+    python recipes/demo.py [--steps 40] [--out videos] [--tasks valve baoding ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import torch
+
+from pddm_torchrl.envs import TASKS, make_env
+from pddm_torchrl.video import write_mp4
+
+
+def smooth_actions(steps: int, action_dim: int, seed: int) -> torch.Tensor:
+    """Slow sinusoids in ``[-0.6, 0.6]``, a random frequency and phase per actuator."""
+    generator = torch.Generator().manual_seed(seed)
+    frequency = 0.05 + 0.1 * torch.rand(action_dim, generator=generator)
+    phase = 2 * math.pi * torch.rand(action_dim, generator=generator)
+    time = torch.arange(steps, dtype=torch.float32).unsqueeze(-1)
+    return 0.6 * torch.sin(2 * math.pi * frequency * time + phase)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument("--out", default="videos")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    args = parser.parse_args()
+    for task in args.tasks:
+        env = make_env(task, seed=0, from_pixels=True, render_kwargs={"height": 240, "width": 320})
+        actions = smooth_actions(args.steps, env.action_spec.shape[-1], seed=0)
+
+        def scripted_policy(td, actions=actions):
+            return td.set("action", actions[td["step_count"].squeeze(-1)])
+
+        rollout = env.rollout(args.steps, scripted_policy)
+        frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
+        total_reward = rollout["next", "reward"].sum().item()
+        control_timestep = env.base_env._env.control_timestep()
+        path = write_mp4(frames, f"{args.out}/{task}.mp4", fps=1 / control_timestep)
+        print(f"{task}: {len(rollout)} steps, return {total_reward:.1f}, video {path}")
+
+
+if __name__ == "__main__":
+    main()
