@@ -86,7 +86,9 @@ class PDDMTask(base.Task):
         for (name, size), piece in zip(self.layout.fields, pieces, strict=True):
             piece = np.asarray(piece, dtype=np.float64).reshape(-1)
             if piece.shape != (size,):
-                raise RuntimeError(f"Observation field {name!r} has {piece.size} values, not {size}.")
+                raise RuntimeError(
+                    f"Observation field {name!r} has {piece.size} values, not {size}."
+                )
             observation[name] = piece
         return observation
 
