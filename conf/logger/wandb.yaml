@@ -1,0 +1,3 @@
+backend: wandb
+project: pddm_torchrl
+mode: offline               # no network needed; `wandb sync` uploads later

@@ -1,0 +1,10 @@
+# Ensemble of M MLPs predicting normalized state deltas (paper, section 4.1 and appendix).
+ensemble_size: ${task.ensemble_size}
+hidden_sizes: [500, 500]
+learn_variance: false
+epochs: ${task.epochs}
+batch_size: 500
+lr: 1.0e-3
+warm_start: false           # the paper retrains from scratch each iteration (its ablation: little difference)
+validation_fraction: 0.1
+augment: null               # null or swap_balls (baoding symmetry augmentation)

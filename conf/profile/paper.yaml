@@ -1,0 +1,2 @@
+# The paper's settings: no overrides.
+overrides: {}

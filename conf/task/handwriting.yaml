@@ -1,0 +1,13 @@
+# Handwriting, one fixed trajectory.
+# Paper, Table 1: R=40 T=100 H=7 N=700 gamma=0.5 beta=0.5 M=3 E=40.
+name: handwriting
+options: {trajectory: fixed}
+eval_options: ${.options}  # options of the evaluation episodes
+rollouts_per_iteration: 40  # R
+rollout_length: 100  # T
+horizon: 7  # H
+num_samples: 700  # N
+gamma: 0.5
+beta: 0.5
+ensemble_size: 3  # M
+epochs: 40  # E

@@ -1,0 +1,71 @@
+"""Checks and profile handling for the Hydra configs in ``conf/``.
+
+Precedence of a value, lowest first: the group defaults (``planner/``, ``model/``, ...), the
+task's Table 1 values (``task/<name>.yaml``), the profile (``profile/<name>.yaml``, a mapping
+of dotted keys), and the command line. Hydra appends ``+task=...`` after the other defaults, so
+the profile cannot be a plain config group over the task; :func:`apply_profile` applies it
+after composition instead, skipping every key the command line set.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
+
+
+def known_tasks(conf_dir: pathlib.Path = CONF_DIR) -> list[str]:
+    """The task configs available to ``+task=<name>``."""
+    return sorted(path.stem for path in (conf_dir / "task").glob("*.yaml"))
+
+
+def require_task(cfg: DictConfig, conf_dir: pathlib.Path = CONF_DIR) -> None:
+    """Raise a clear error listing the tasks when no ``+task=<name>`` was given."""
+    if "task" not in cfg:
+        raise ValueError(
+            f"No task selected: add +task=<name> with <name> one of {known_tasks(conf_dir)}."
+        )
+
+
+def overridden_keys(command_line: list[str]) -> set[str]:
+    """The dotted keys set on the command line (``a.b=1``, ``+a.b=1``, ``++a.b=1``)."""
+    return {item.split("=", 1)[0].lstrip("+~") for item in command_line if "=" in item}
+
+
+def apply_profile(cfg: DictConfig, command_line: list[str]) -> None:
+    """Apply ``cfg.profile.overrides`` in place, except for keys set on the command line."""
+    skip = overridden_keys(command_line)
+    with open_dict(cfg):
+        for key, value in cfg.profile.overrides.items():
+            if key not in skip:
+                OmegaConf.update(cfg, key, value, merge=False)
+
+
+def _positive(cfg: DictConfig, key: str, *, allow_zero: bool = False) -> None:
+    value = OmegaConf.select(cfg, key)
+    minimum = 0 if allow_zero else 1
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        kind = "a non-negative" if allow_zero else "a positive"
+        raise ValueError(f"{key} must be {kind} integer, got {value!r}.")
+
+
+def validate(cfg: DictConfig) -> None:
+    """Fail fast, naming the key, on values the run cannot use."""
+    for key in ("random_rollouts", "num_envs", "task.rollouts_per_iteration"):
+        _positive(cfg, key)
+    for key in ("task.rollout_length", "planner.horizon", "planner.num_samples", "model.epochs"):
+        _positive(cfg, key)
+    for key in ("iterations", "eval_episodes"):
+        _positive(cfg, key, allow_zero=True)
+    if cfg.task.rollouts_per_iteration % cfg.num_envs:
+        raise ValueError(
+            f"task.rollouts_per_iteration ({cfg.task.rollouts_per_iteration}) must be a multiple "
+            f"of num_envs ({cfg.num_envs}): each env runs whole rollouts."
+        )
+    if cfg.collector.name == "multi_sync" and cfg.num_envs % cfg.collector.num_workers:
+        raise ValueError(
+            f"num_envs ({cfg.num_envs}) must be a multiple of collector.num_workers "
+            f"({cfg.collector.num_workers})."
+        )

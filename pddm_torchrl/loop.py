@@ -1,0 +1,231 @@
+"""Algorithm 1 glue used by ``recipes/train.py``: builders for the envs, the ensemble, the
+planner, the collectors and the replay buffer, and the per-iteration metrics.
+
+Each builder reads one config group (``conf/``) and returns a TorchRL object; the recipe reads
+top to bottom as the paper's Algorithm 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors.utils import split_trajectories
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs.utils import RandomPolicy
+
+from pddm_torchrl.envs import make_env
+from pddm_torchrl.models import EnsembleDynamics, SymmetryAugmentation
+from pddm_torchrl.planners import (
+    CEMPlanner,
+    FilteredMPPIPlanner,
+    PlannerBase,
+    RandomShootingPlanner,
+)
+from pddm_torchrl.rewards import TaskReward
+
+PLANNERS: dict[str, type[PlannerBase]] = {
+    "mppi": FilteredMPPIPlanner,
+    "cem": CEMPlanner,
+    "random_shooting": RandomShootingPlanner,
+}
+MODEL_DTYPES = {None: None, "float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}
+ENV_BATCHES = {"serial": SerialEnv, "parallel": ParallelEnv}
+
+
+def make_batched_env(
+    task: str, options: dict, num_envs: int, rollout_length: int, env_batch: str = "serial"
+) -> EnvBase:
+    """``num_envs`` copies of ``make_env(task, max_episode_steps=rollout_length, **options)``
+    batched into one env of batch size ``[num_envs]`` (so the planner plans them in one call).
+    """
+    if env_batch not in ENV_BATCHES:
+        raise ValueError(
+            f"collector.env_batch must be one of {sorted(ENV_BATCHES)}, got {env_batch!r}."
+        )
+    make_one = functools.partial(make_env, task, max_episode_steps=rollout_length, **options)
+    return ENV_BATCHES[env_batch](num_envs, make_one)
+
+
+def make_model(cfg: DictConfig, observation_dim: int, action_dim: int) -> EnsembleDynamics:
+    """The ensemble of ``cfg.model`` for the given sizes."""
+    return EnsembleDynamics(
+        observation_dim,
+        action_dim,
+        ensemble_size=cfg.ensemble_size,
+        hidden_sizes=tuple(cfg.hidden_sizes),
+        learn_variance=cfg.learn_variance,
+    )
+
+
+def make_planner(
+    cfg: DictConfig, world_model: EnsembleDynamics, reward: TaskReward, action_spec
+) -> PlannerBase:
+    """The planner named by ``cfg.name`` (mppi, cem, random_shooting) with the other keys of
+    ``cfg`` as its arguments."""
+    if cfg.name not in PLANNERS:
+        raise ValueError(f"planner.name must be one of {sorted(PLANNERS)}, got {cfg.name!r}.")
+    options = OmegaConf.to_container(cfg, resolve=True)
+    options.pop("name")
+    dtype = options.pop("model_dtype", None)
+    if dtype not in MODEL_DTYPES:
+        raise ValueError(f"planner.model_dtype must be one of {list(MODEL_DTYPES)}, got {dtype!r}.")
+    return PLANNERS[cfg.name](
+        world_model, reward, action_spec, model_dtype=MODEL_DTYPES[dtype], **options
+    )
+
+
+def make_augmentation(name: str | None):
+    """The fit-time data augmentation named in ``model.augment`` (``None`` or ``swap_balls``)."""
+    if name is None:
+        return None
+    if name != "swap_balls":
+        raise ValueError(f"model.augment must be null or 'swap_balls', got {name!r}.")
+    from pddm_torchrl.tasks.baoding import swap_balls
+
+    return SymmetryAugmentation(swap_balls)
+
+
+def make_buffer(capacity: int) -> TensorDictReplayBuffer:
+    """The dataset D of Algorithm 1: a replay buffer of transitions in TorchRL's layout."""
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=500)
+
+
+def make_collector(
+    cfg: DictConfig, env_fn, policy, frames_per_batch: int
+) -> Collector | MultiSyncCollector:
+    """An endless collector of batches of ``frames_per_batch`` transitions.
+
+    ``cfg.name``: ``single`` (one in-process :class:`~torchrl.collectors.Collector`) or
+    ``multi_sync`` (:class:`~torchrl.collectors.MultiSyncCollector` over ``cfg.num_workers``
+    processes). Environments restart at each batch, so a batch holds whole rollouts.
+    """
+    common = dict(
+        frames_per_batch=frames_per_batch,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=True,
+    )
+    if cfg.name == "single":
+        return Collector(env_fn, policy, **common)
+    if cfg.name == "multi_sync":
+        return MultiSyncCollector([env_fn] * cfg.num_workers, policy, **common)
+    raise ValueError(f"collector.name must be 'single' or 'multi_sync', got {cfg.name!r}.")
+
+
+def collect_random(env: EnvBase, frames: int) -> TensorDictBase:
+    """Rollouts of a uniform random policy (the seed data of Algorithm 1)."""
+    collector = Collector(
+        env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=frames
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch
+
+
+def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, float]:
+    """Return, success rate and drop rate of the complete episodes in a collected batch.
+
+    An episode is complete when its last transition is ``done`` (a drop or the time limit);
+    success follows ``reward.episode_success`` (``docs/tasks.md``).
+    """
+    trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
+    mask = trajectories["collector", "mask"]
+    lengths = mask.sum(-1)
+    last = (lengths - 1).clamp_min(0)
+    rows = torch.arange(len(lengths))
+    complete = trajectories["next", "done"].squeeze(-1)[rows, last] & (lengths > 0)
+    returns, successes, drops = [], [], []
+    for index in torch.nonzero(complete).flatten().tolist():
+        length = int(lengths[index])
+        episode = trajectories[index, :length]
+        terminated = episode["next", "terminated"].squeeze(-1)
+        returns.append(float(episode["next", "reward"].sum()))
+        successes.append(bool(reward.episode_success(episode["next", "observation"], terminated)))
+        drops.append(bool(terminated.any()))
+    if not returns:
+        return {
+            "episodes": 0,
+            "episode_reward": math.nan,
+            "success_rate": math.nan,
+            "drop_rate": math.nan,
+        }
+    count = len(returns)
+    return {
+        "episodes": count,
+        "episode_reward": sum(returns) / count,
+        "success_rate": sum(successes) / count,
+        "drop_rate": sum(drops) / count,
+    }
+
+
+def planner_ms_per_step(
+    planner: PlannerBase, observation_td: TensorDictBase, repeats: int = 3
+) -> float:
+    """Median wall-clock milliseconds of one planner call on a batch of env states."""
+    td = observation_td.clone()
+    td["is_init"] = torch.ones_like(td["is_init"])
+    timings = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        planner(td.clone())
+        timings.append(time.perf_counter() - start)
+    return 1000.0 * sorted(timings)[len(timings) // 2]
+
+
+def evaluate_episodes(
+    planner: PlannerBase,
+    task: str,
+    options: dict,
+    *,
+    episodes: int,
+    episode_length: int,
+    seed: int,
+    reward: TaskReward,
+    video_path=None,
+) -> dict[str, float]:
+    """Run ``episodes`` planner episodes of up to ``episode_length`` steps on a fresh env.
+
+    With ``video_path``, the first episode is rendered and written there as an mp4.
+    """
+    from pddm_torchrl.video import write_mp4
+
+    render = video_path is not None
+    env = make_env(
+        task,
+        seed=seed,
+        max_episode_steps=episode_length,
+        from_pixels=render,
+        render_kwargs={"height": 240, "width": 320} if render else None,
+        **options,
+    ).append_transform(planner.make_tensordict_primer())
+    rollouts = []
+    for episode in range(episodes):
+        rollout = env.rollout(episode_length, planner, break_when_any_done=True)
+        if render and episode == 0:
+            frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
+            write_mp4(frames, video_path, fps=1 / env.base_env._env.control_timestep())
+        rollouts.append(rollout.exclude("pixels", ("next", "pixels")))
+    env.close()
+    batch = torch.cat(rollouts)
+    batch["collector", "traj_ids"] = torch.cat(
+        [torch.full((len(r),), i) for i, r in enumerate(rollouts)]
+    )
+    return episode_metrics(batch, reward)
+
+
+def write_metrics_csv(path, rows: list[dict]) -> None:
+    """Write every iteration's metrics to one CSV file (rewritten whole: it is small)."""
+    import csv
+
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    with open(path, "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)

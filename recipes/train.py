@@ -1,0 +1,188 @@
+"""PDDM training: Algorithm 1 of the paper, composed from TorchRL parts.
+
+    python recipes/train.py +task=valve                       # the paper's valve settings
+    python recipes/train.py +task=baoding profile=quick       # a few minutes on 2 cores
+    python recipes/train.py -m +task=valve profile=quick planner.gamma=1,10   # Hydra sweep
+    python recipes/train.py +task=valve resume=true           # continue the newest valve run
+
+Every run directory holds the resolved config, ``metrics.csv`` and an atomic checkpoint
+(``pddm_torchrl/checkpoint.py``) written after every iteration.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+import random
+import time
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import get_logger
+
+from pddm_torchrl import config as configuration
+from pddm_torchrl.checkpoint import latest_run, load_checkpoint, save_checkpoint
+from pddm_torchrl.envs import make_env, make_reward
+from pddm_torchrl.loop import (
+    collect_random,
+    episode_metrics,
+    evaluate_episodes,
+    make_augmentation,
+    make_batched_env,
+    make_buffer,
+    make_collector,
+    make_model,
+    make_planner,
+    planner_ms_per_step,
+    write_metrics_csv,
+)
+from pddm_torchrl.models import fit
+
+
+def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
+    """The run directory, its config and whether it resumes a checkpointed run.
+
+    ``resume=true`` picks the newest run of the task under ``runs_root``; a path picks that
+    run. A resumed run keeps its saved config, except ``iterations`` (a run can be extended).
+    """
+    if cfg.resume is False:
+        return pathlib.Path(cfg.run_dir), cfg, False
+    run_dir = (
+        latest_run(cfg.runs_root, cfg.task.name) if cfg.resume is True else pathlib.Path(cfg.resume)
+    )
+    saved_file = run_dir / "checkpoint" / "config.yaml"
+    if not saved_file.exists():
+        saved_file = run_dir / "checkpoint.old" / "config.yaml"
+    saved = OmegaConf.load(saved_file) if saved_file.exists() else None
+    if saved is None:
+        raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint config in {run_dir}.")
+    if saved.task.name != cfg.task.name:
+        raise ValueError(
+            f"resume={cfg.resume}: the run in {run_dir} trained task {saved.task.name!r}, "
+            f"not {cfg.task.name!r}."
+        )
+    saved.iterations = cfg.iterations
+    return run_dir, saved, True
+
+
+@hydra.main(config_path="../conf", config_name="config", version_base=None)
+def main(cfg: DictConfig) -> None:
+    configuration.require_task(cfg)
+    configuration.apply_profile(cfg, HydraConfig.get().overrides.task)
+    configuration.validate(cfg)
+    run_dir, cfg, resuming = resolve_run(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+
+    task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
+    R = cfg.task.rollouts_per_iteration
+    env_fn = functools.partial(
+        make_batched_env,
+        task,
+        options,
+        cfg.num_envs // cfg.collector.get("num_workers", 1),
+        T,
+        cfg.collector.env_batch,
+    )
+    probe = make_env(task, **options)
+    reward = make_reward(task)
+    model = make_model(
+        cfg.model, probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
+    )
+    planner = make_planner(cfg.planner, model, reward, probe.action_spec)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.lr)
+    augment = make_augmentation(cfg.model.augment)
+    dataset = make_buffer(capacity=cfg.buffer_size)
+    logger = get_logger(
+        cfg.logger.backend,
+        logger_name=str(run_dir),
+        experiment_name=f"{task}_seed{cfg.seed}",
+        **(
+            {"wandb_kwargs": {"mode": cfg.logger.mode, "project": cfg.logger.project}}
+            if cfg.logger.backend == "wandb"
+            else {}
+        ),
+    )
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+
+    # Algorithm 1, line 1: the dataset D starts with rollouts of a random policy.
+    if resuming:
+        state = load_checkpoint(run_dir, model=model, buffer=dataset)
+        optimizer.load_state_dict(state["optimizer"])
+    else:
+        random_env = env_fn()
+        random_env.set_seed(cfg.seed)
+        dataset.extend(collect_random(random_env, cfg.random_rollouts * T).reshape(-1))
+        state = {"iteration": 0, "metrics": [], "wall_clock": 0.0}
+        state["optimizer"] = optimizer.state_dict()
+        save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
+
+    collector = make_collector(cfg.collector, env_fn, planner, frames_per_batch=R * T)
+    collector.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1))
+    batches = iter(collector)
+    for iteration in range(state["iteration"] + 1, cfg.iterations + 1):
+        start = time.perf_counter()
+        # line 3: train the ensemble f_theta on D (normalizers refreshed from D).
+        losses = fit(
+            model,
+            dataset,
+            cfg.model.epochs,
+            cfg.model.batch_size,
+            cfg.model.lr,
+            warm_start=cfg.model.warm_start,
+            optimizer=optimizer,
+            validation_fraction=cfg.model.validation_fraction,
+            augment=augment,
+        )
+        collector.update_policy_weights_()
+        fitted = time.perf_counter()
+        # lines 4-9: R rollouts of T steps, planning with MPC on the model at every step;
+        # line 10: append them to D.
+        batch = next(batches)
+        dataset.extend(batch.reshape(-1))
+        collected = time.perf_counter()
+
+        metrics = {"iteration": iteration, "env_steps": len(dataset)}
+        metrics.update(episode_metrics(batch, reward))
+        if cfg.eval_episodes or cfg.video:
+            evaluation = evaluate_episodes(
+                planner,
+                task,
+                dict(cfg.task.eval_options),
+                episodes=max(cfg.eval_episodes, 1),
+                episode_length=T,
+                seed=cfg.seed + iteration,
+                reward=reward,
+                video_path=run_dir / "videos" / f"iteration_{iteration:03d}.mp4"
+                if cfg.video
+                else None,
+            )
+            metrics.update({f"eval_{key}": value for key, value in evaluation.items()})
+        metrics["train_loss"] = float(losses["train_loss"][-1].mean())
+        metrics["validation_loss"] = float(losses["validation_loss"][-1].mean())
+        metrics["planner_ms_per_step"] = planner_ms_per_step(planner, batch[..., 0])
+        metrics["fit_seconds"] = fitted - start
+        metrics["collect_seconds"] = collected - fitted
+        state["wall_clock"] += time.perf_counter() - start
+        metrics["wall_clock"] = state["wall_clock"]
+        for key, value in metrics.items():
+            logger.log_scalar(key, value, step=metrics["env_steps"])
+        state["metrics"].append(metrics)
+        write_metrics_csv(run_dir / "metrics.csv", state["metrics"])
+        state.update(iteration=iteration, optimizer=optimizer.state_dict())
+        save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
+        print(
+            f"[{task}] iteration {iteration}: reward {metrics['episode_reward']:.1f}, "
+            f"success {metrics['success_rate']:.2f}, drops {metrics['drop_rate']:.2f}, "
+            f"{metrics['env_steps']} env steps, {state['wall_clock']:.0f} s"
+        )
+    collector.shutdown()
+
+
+if __name__ == "__main__":
+    main()
