@@ -21,7 +21,7 @@ video: false                  # write an mp4 of one evaluation episode per itera
 
 hydra:
   run:
-    dir: ${runs_root}/${task.name}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
+    dir: ${runs_root}/${oc.select:task.name,no_task}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
   sweep:
     dir: ${runs_root}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra:job.num}

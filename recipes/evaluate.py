@@ -1,0 +1,64 @@
+"""Evaluate a trained PDDM run: reload its checkpoint, plan N episodes of any length.
+
+    python recipes/evaluate.py run_dir=runs/baoding/<run> episodes=5 episode_length=1000
+    python recipes/evaluate.py run_dir=runs/baoding/<run> +task_options.direction=cw  # repurposing
+
+The model trained on the run's task is reused as is; ``task_options`` change the task at run
+time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
+without training. Prints the success rate and writes the metrics to
+``<run_dir>/evaluation/<task>_<options>_T<length>.json`` and, with ``video=true``, an mp4 of
+the first episode beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from pddm_torchrl.checkpoint import find_checkpoint
+from pddm_torchrl.envs import make_env, make_reward
+from pddm_torchrl.loop import evaluate_episodes, make_model, make_planner
+
+
+@hydra.main(config_path="../conf", config_name="evaluate", version_base=None)
+def main(cfg: DictConfig) -> None:
+    run_dir = pathlib.Path(cfg.run_dir)
+    checkpoint = find_checkpoint(run_dir)
+    run = OmegaConf.load(checkpoint / "config.yaml")
+    task = run.task.name
+    options = {**run.task.eval_options, **cfg.task_options}
+    probe = make_env(task, **options)
+    reward = make_reward(task)
+    model = make_model(
+        run.model, probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
+    )
+    model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
+    planner = make_planner(run.planner, model, reward, probe.action_spec)
+    length = cfg.episode_length or run.task.rollout_length
+    name = "_".join([task, *(f"{key}-{value}" for key, value in options.items()), f"T{length}"])
+    out_dir = run_dir / "evaluation"
+    torch.manual_seed(cfg.seed)
+    metrics = evaluate_episodes(
+        planner,
+        task,
+        options,
+        episodes=cfg.episodes,
+        episode_length=length,
+        seed=cfg.seed,
+        reward=reward,
+        video_path=out_dir / f"{name}.mp4" if cfg.video else None,
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{name}.json").write_text(json.dumps(metrics, indent=2))
+    print(
+        f"{name}: {metrics['episodes']} episodes, success rate {metrics['success_rate']:.2f}, "
+        f"drop rate {metrics['drop_rate']:.2f}, mean return {metrics['episode_reward']:.1f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
