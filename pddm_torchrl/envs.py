@@ -107,7 +107,7 @@ def make_env(
     env = TransformedEnv(
         base_env,
         Compose(
-            CatTensors(in_keys=layout.names, out_key="observation", del_keys=True),
+            CatTensors(in_keys=layout.names, out_key="observation", del_keys=True, sort=False),
             DoubleToFloat(),
             InitTracker(),
             StepCounter(max_steps=max_episode_steps),

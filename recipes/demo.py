@@ -28,6 +28,15 @@ def smooth_actions(steps: int, action_dim: int, seed: int) -> torch.Tensor:
     return 0.6 * torch.sin(2 * math.pi * frequency * time + phase)
 
 
+def replay(actions: torch.Tensor):
+    """A policy playing ``actions[t]`` at step ``t`` (read from ``"step_count"``)."""
+
+    def policy(td):
+        return td.set("action", actions[td["step_count"].squeeze(-1)])
+
+    return policy
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=40)
@@ -38,10 +47,7 @@ def main() -> None:
         env = make_env(task, seed=0, from_pixels=True, render_kwargs={"height": 240, "width": 320})
         actions = smooth_actions(args.steps, env.action_spec.shape[-1], seed=0)
 
-        def scripted_policy(td, actions=actions):
-            return td.set("action", actions[td["step_count"].squeeze(-1)])
-
-        rollout = env.rollout(args.steps, scripted_policy)
+        rollout = env.rollout(args.steps, replay(actions))
         frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
         total_reward = rollout["next", "reward"].sum().item()
         control_timestep = env.base_env._env.control_timestep()

@@ -84,7 +84,7 @@ class PDDMTask(base.Task):
         pieces = self.observation_pieces(physics)
         observation = collections.OrderedDict()
         for (name, size), piece in zip(self.layout.fields, pieces, strict=True):
-            piece = np.asarray(piece, dtype=np.float64).reshape(-1)
+            piece = np.array(piece, dtype=np.float64).reshape(-1)  # a copy, not a physics view
             if piece.shape != (size,):
                 raise RuntimeError(
                     f"Observation field {name!r} has {piece.size} values, not {size}."

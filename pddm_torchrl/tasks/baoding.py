@@ -1,0 +1,296 @@
+"""Baoding balls (paper, Section 5 and Table 2): the 24-DoF Adroit hand rotates two balls.
+
+Two free balls (radius 0.028 m, mass 0.043 kg) lie in the upturned palm of the Adroit hand
+(:func:`~pddm_torchrl.tasks.adroit.hand_scene_spec`). Each ball follows its own target; the
+two targets move on one ellipse above the palm, half a turn apart, one turn every 60 control
+steps (6 s), counter-clockwise seen from above (``direction="ccw"``, the training task) or
+clockwise (``direction="cw"``, for model repurposing at evaluation). Every episode starts from
+the same rest state (hand at the zero action's pose, balls settled in the palm) with the balls
+nudged by a small random offset. The reward is :class:`~pddm_torchrl.rewards.BaodingReward`; a
+ball falling below its drop height ends the episode.
+
+The hand is fixed in the world with its fingers along world ``+y`` and its palm facing world
+``+z``, so the palm frame used for the targets has world axes: ``x`` across the palm (towards
+the thumb), ``y`` along it (towards the fingers), ``z`` up.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import torch
+from dm_control.rl import control
+
+from pddm_torchrl.rewards import BAODING_LAYOUT, BaodingReward
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
+from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
+
+#: Control timestep (s) of Table 2.
+CONTROL_TIMESTEP = 0.1
+#: Ball radius (m) and mass (kg) of the original code.
+BALL_RADIUS = 0.028
+BALL_MASS = 0.043
+#: The balls' free joints (and bodies), in observation order.
+BALLS = ("ball1", "ball2")
+#: The mocap bodies that show the targets (visual only), in observation order.
+TARGET_MARKERS = ("target1", "target2")
+#: Control steps per turn of the targets.
+PERIOD_STEPS = 60
+#: Centre (m, world x and y) of the targets' ellipse: the midpoint of the two balls at rest
+#: (rounded to the millimetre).
+ELLIPSE_CENTRE = (-0.015, -0.206)
+#: Semi-axes (m) of the ellipse across the palm (world x) and along it (world y).
+ELLIPSE_SEMI_AXES = (0.03, 0.04)
+#: Angle (rad, from world +x) on the ellipse of ball 1's target at step 0: ball 1 rests on the
+#: wrist and little-finger side, ball 2 (half a turn ahead) on the finger and thumb side, so at
+#: step 0 each target lies within 1 cm of its ball at rest.
+START_ANGLE = -2.0 * math.pi / 3
+#: Rotation sign of each ``direction`` option, seen from above (from world ``+z``).
+DIRECTIONS = {"ccw": 1.0, "cw": -1.0}
+#: Seconds of simulation with the zero action that let the balls settle into the rest state.
+SETTLE_TIME = 2.0
+#: Half-width (m) of the uniform offset added to each ball's rest x and y at reset.
+START_JITTER = 0.002
+#: The camera that shows the task (camera 0): above the wrist, looking down at the palm.
+CAMERA = "baoding"
+_CAMERA_POS = (-0.015, -0.356, 0.49)
+_CAMERA_QUAT = (math.cos(math.pi / 12), math.sin(math.pi / 12), 0.0, 0.0)  # 30 deg about x
+
+_BALL_COLOURS = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
+#: Height (m) above the target height at which the scene places the balls before they settle.
+_PLACEMENT_LIFT = 0.005
+_MARKER_RADIUS = 0.008
+
+
+def target_positions(step: int, direction: str = "ccw") -> np.ndarray:
+    """The targets' ``(x, y)`` (m, world frame) at control step ``step``, shape ``[2, 2]``.
+
+    Row ``i`` is ball ``i + 1``'s target; the targets lie on the ellipse of centre
+    :data:`ELLIPSE_CENTRE` and semi-axes :data:`ELLIPSE_SEMI_AXES`, half a turn apart, and
+    turn by ``2 pi / 60`` rad per step in ``direction`` (``"ccw"`` or ``"cw"``).
+
+    Examples:
+        >>> targets = target_positions(0)
+        >>> targets.shape
+        (2, 2)
+        >>> bool(np.allclose(targets.mean(axis=0), ELLIPSE_CENTRE))  # half a turn apart
+        True
+        >>> bool(np.allclose(target_positions(60, "cw"), targets))  # one turn in 60 steps
+        True
+    """
+    turns = (step % PERIOD_STEPS) / PERIOD_STEPS
+    angle = START_ANGLE + direction_sign(direction) * 2.0 * math.pi * turns
+    angles = np.array([angle, angle + math.pi])
+    unit = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+    return np.asarray(ELLIPSE_CENTRE) + np.asarray(ELLIPSE_SEMI_AXES) * unit
+
+
+def direction_sign(direction: str) -> float:
+    """``+1`` for ``"ccw"``, ``-1`` for ``"cw"``; anything else raises a ``ValueError``."""
+    if direction not in DIRECTIONS:
+        raise ValueError(
+            f"Unknown direction {direction!r}; accepted values are {sorted(DIRECTIONS)}."
+        )
+    return DIRECTIONS[direction]
+
+
+def swap_balls(observation: torch.Tensor) -> torch.Tensor:
+    """Exchange the two balls and their targets: the original code's symmetry augmentation.
+
+    The balls are identical, so a transition with ball 1 and ball 2 relabelled is just as
+    valid; applying the swap to both observations of a transition doubles the data. The
+    hand's joint angles are unchanged.
+
+    Args:
+        observation (Tensor): baoding observations, shape ``[*B, 40]``.
+
+    Returns:
+        Tensor: shape ``[*B, 40]``, with ball 1's position, velocity and target exchanged with
+        ball 2's.
+
+    Examples:
+        >>> import torch
+        >>> observation = torch.arange(80.0).reshape(2, 40)
+        >>> swapped = swap_balls(observation)
+        >>> swapped[0, 24:30]
+        tensor([30., 31., 32., 33., 34., 35.])
+        >>> bool(torch.equal(swap_balls(swapped), observation))
+        True
+    """
+    BAODING_LAYOUT.check(observation)
+    order = (
+        "hand_qpos",
+        "ball2_position",
+        "ball2_velocity",
+        "ball1_position",
+        "ball1_velocity",
+        "target2_xy",
+        "target1_xy",
+    )
+    return torch.cat([BAODING_LAYOUT.get(observation, name) for name in order], dim=-1)
+
+
+def _add_first_camera(spec: mujoco.MjSpec, name: str, pos, quat) -> None:
+    """Add a world camera and re-add the scene's world cameras after it, so it is camera 0.
+
+    The re-added cameras keep their names and their compiled (world) poses and field of view.
+    """
+    model = spec.compile()
+    scene_cameras = []
+    for camera in spec.worldbody.cameras:
+        compiled = model.camera(camera.name)
+        scene_cameras.append(
+            {
+                "name": camera.name,
+                "pos": compiled.pos.copy(),
+                "quat": compiled.quat.copy(),
+                "fovy": camera.fovy,
+            }
+        )
+        spec.delete(camera)
+    spec.worldbody.add_camera(name=name, pos=list(pos), quat=list(quat))
+    for camera in scene_cameras:
+        spec.worldbody.add_camera(**camera)
+
+
+def baoding_scene_spec() -> mujoco.MjSpec:
+    """The Adroit hand scene with the two balls, the target markers and the task camera.
+
+    The balls start 5 mm above their step-0 targets at the target height; the markers are
+    small translucent spheres in the balls' colours that collide with nothing.
+    """
+    spec = hand_scene_spec()
+    height = BaodingReward.target_height
+    for ball, marker, colour, (x, y) in zip(
+        BALLS, TARGET_MARKERS, _BALL_COLOURS, target_positions(0), strict=True
+    ):
+        body = spec.worldbody.add_body(name=ball, pos=[x, y, height + _PLACEMENT_LIFT])
+        body.add_freejoint(name=ball)
+        body.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[BALL_RADIUS, 0.0, 0.0],
+            mass=BALL_MASS,
+            rgba=list(colour),
+        )
+        target = spec.worldbody.add_body(name=marker, pos=[x, y, height], mocap=True)
+        target.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[_MARKER_RADIUS, 0.0, 0.0],
+            rgba=[*colour[:3], 0.5],
+            contype=0,
+            conaffinity=0,
+        )
+    _add_first_camera(spec, CAMERA, _CAMERA_POS, _CAMERA_QUAT)
+    return spec
+
+
+def settled_qpos(physics) -> np.ndarray:
+    """The rest state: the hand at the zero action's pose and the balls settled in the palm.
+
+    Starting from the scene's initial ball positions with every hand joint at its actuator's
+    mid-range target (the zero action), :data:`SETTLE_TIME` seconds are simulated with the
+    zero action. Returns ``qpos`` (shape ``[nq]``); ``physics`` is left in that state.
+    """
+    model = physics.model
+    mid_range = model.actuator_ctrlrange.mean(axis=1)
+    with physics.reset_context():
+        physics.data.qpos[model.jnt_qposadr[model.actuator_trnid[:, 0]]] = mid_range
+    physics.set_control(mid_range)
+    for _ in range(int(round(SETTLE_TIME / physics.timestep()))):
+        physics.step()
+    return physics.data.qpos.copy()
+
+
+class BaodingBalls(PDDMTask):
+    """Rotate two Baoding balls in the palm of the Adroit hand (observation 40, action 24).
+
+    Args:
+        rest_qpos (np.ndarray): the rest state of :func:`settled_qpos`, shape ``[nq]``.
+        direction (str): ``"ccw"`` (counter-clockwise seen from above, the training task) or
+            ``"cw"``. Defaults to ``"ccw"``.
+        random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Examples:
+        >>> import numpy as np
+        >>> env = load(random=0)
+        >>> observation = env.reset().observation
+        >>> bool(np.allclose(observation["target1_xy"], target_positions(0)[0]))
+        True
+        >>> observation = env.step(np.zeros(24)).observation
+        >>> bool(np.allclose(observation["target1_xy"], target_positions(1)[0]))
+        True
+    """
+
+    def __init__(self, rest_qpos: np.ndarray, direction: str = "ccw", random=None):
+        direction_sign(direction)
+        super().__init__(BaodingReward(), random=random)
+        self.rest_qpos = np.array(rest_qpos, dtype=np.float64)
+        self.direction = direction
+        self.step_count = 0
+
+    def targets(self) -> np.ndarray:
+        """The current targets' ``(x, y)``, shape ``[2, 2]`` (see :func:`target_positions`)."""
+        return target_positions(self.step_count, self.direction)
+
+    def sample_episode(self, physics) -> None:
+        """The rest state, each ball's ``x, y`` offset by ``U(-2 mm, 2 mm)``; targets of step 0."""
+        physics.data.qpos[:] = self.rest_qpos
+        for ball in BALLS:
+            physics.named.data.qpos[ball][:2] += self.random.uniform(
+                -START_JITTER, START_JITTER, size=2
+            )
+        self.step_count = 0
+        self._show_targets(physics)
+
+    def before_step(self, action, physics) -> None:
+        """Apply the action and advance the targets by one step, before the physics steps.
+
+        The observation after the step, and so the reward of the transition, carry the new
+        targets; moving the markers before the physics step keeps the rendered frame in sync.
+        """
+        super().before_step(action, physics)
+        self.step_count += 1
+        self._show_targets(physics)
+
+    def _show_targets(self, physics) -> None:
+        height = BaodingReward.target_height
+        for marker, (x, y) in zip(TARGET_MARKERS, self.targets(), strict=True):
+            physics.named.data.mocap_pos[marker] = (x, y, height)
+
+    def observation_pieces(self, physics) -> list[np.ndarray]:
+        """Hand qpos (24), per ball its centre (3) and linear velocity (3), targets' x, y (2 + 2).
+
+        A free joint has 7 ``qpos`` entries (position, quaternion) but 6 ``qvel`` entries
+        (linear velocity in the world frame, then angular velocity): the first three of each.
+        """
+        qpos, qvel = physics.named.data.qpos, physics.named.data.qvel
+        pieces = [qpos[list(HAND_JOINTS)]]
+        for ball in BALLS:
+            pieces += [qpos[ball][:3], qvel[ball][:3]]
+        return [*pieces, *self.targets()]
+
+
+def load(*, direction: str = "ccw", random=None) -> control.Environment:
+    """The Baoding-balls dm_control environment (control timestep 0.1 s, Table 2).
+
+    Keyword Args:
+        direction (str): the targets' rotation seen from above, ``"ccw"`` (the training task)
+            or ``"cw"`` (model repurposing). Defaults to ``"ccw"``.
+        random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Examples:
+        >>> env = load(direction="cw", random=0)
+        >>> env.control_timestep()
+        0.1
+        >>> env.reset().observation["hand_qpos"].shape
+        (24,)
+    """
+    physics = physics_from_spec(baoding_scene_spec())
+    task = BaodingBalls(settled_qpos(physics), direction=direction, random=random)
+    return make_control_environment(physics, task, CONTROL_TIMESTEP)
+
+
+#: The reward module of this task.
+REWARD = BaodingReward
