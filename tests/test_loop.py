@@ -1,0 +1,111 @@
+"""Unit tests of the Algorithm 1 glue: config profiles and checks, episode metrics, checkpoints."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from pddm_torchrl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
+from pddm_torchrl.config import apply_profile, known_tasks, overridden_keys, validate
+from pddm_torchrl.loop import episode_metrics, make_buffer
+from pddm_torchrl.models import EnsembleDynamics
+from pddm_torchrl.rewards import VALVE_LAYOUT, ValveReward
+
+
+def base_config(**task):
+    return OmegaConf.create(
+        {
+            "iterations": 3,
+            "random_rollouts": 2,
+            "num_envs": 2,
+            "eval_episodes": 0,
+            "task": {"rollouts_per_iteration": 4, "rollout_length": 10, **task},
+            "planner": {"horizon": 7, "num_samples": 10},
+            "model": {"epochs": 2},
+            "collector": {"name": "single"},
+            "profile": {"overrides": {"task.rollout_length": 3, "planner.num_samples": 5}},
+        }
+    )
+
+
+def test_every_paper_task_has_a_config():
+    assert {"valve", "cube", "cube8", "handwriting", "handwriting_arbitrary", "baoding"} <= set(
+        known_tasks()
+    )
+
+
+def test_profile_applies_except_where_the_command_line_spoke():
+    cfg = base_config()
+    apply_profile(cfg, ["+task=valve", "planner.num_samples=64"])
+    assert cfg.task.rollout_length == 3
+    assert cfg.planner.num_samples == 10  # the command line's value is kept (set by Hydra)
+    assert overridden_keys(["++a.b=1", "+c=2", "d"]) == {"a.b", "c"}
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("planner.horizon", -1, "planner.horizon must be a positive integer"),
+        ("task.rollout_length", 0, "task.rollout_length must be a positive integer"),
+        ("num_envs", 3, "multiple of num_envs"),
+        ("iterations", -2, "iterations must be a non-negative integer"),
+    ],
+)
+def test_validate_names_the_bad_key(key, value, message):
+    cfg = base_config()
+    OmegaConf.update(cfg, key, value)
+    with pytest.raises(ValueError, match=message):
+        validate(cfg)
+
+
+def valve_observation(angle_error: float) -> torch.Tensor:
+    observation = torch.zeros(VALVE_LAYOUT.dim)
+    observation[VALVE_LAYOUT.slice("valve_angle")] = angle_error
+    return observation
+
+
+def test_episode_metrics_count_complete_episodes_only():
+    # trajectory 0: 3 steps ending at the goal (done); trajectory 1: 2 steps, cut off (not done)
+    errors = [1.0, 0.5, 0.05, 1.0, 1.0]
+    traj_ids = torch.tensor([0, 0, 0, 1, 1])
+    done = torch.tensor([False, False, True, False, False]).unsqueeze(-1)
+    batch = TensorDict(
+        {
+            "collector": {"traj_ids": traj_ids},
+            "next": {
+                "observation": torch.stack([valve_observation(e) for e in errors]),
+                "reward": torch.arange(5.0).unsqueeze(-1),
+                "done": done,
+                "terminated": torch.zeros(5, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[5],
+    )
+    metrics = episode_metrics(batch, ValveReward())
+    assert metrics == {"episodes": 1, "episode_reward": 3.0, "success_rate": 1.0, "drop_rate": 0.0}
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    model = EnsembleDynamics(4, 2, hidden_sizes=(8,))
+    buffer = make_buffer(16)
+    buffer.extend(TensorDict({"observation": torch.randn(5, 4)}, batch_size=[5]))
+    config = OmegaConf.create({"seed": 3})
+    save_checkpoint(tmp_path, model=model, buffer=buffer, state={"iteration": 4}, config=config)
+    save_checkpoint(tmp_path, model=model, buffer=buffer, state={"iteration": 5}, config=config)
+    assert find_checkpoint(tmp_path).name == "checkpoint"
+    assert not (tmp_path / "checkpoint.tmp").exists() and not (tmp_path / "checkpoint.old").exists()
+
+    restored_model, restored_buffer = EnsembleDynamics(4, 2, hidden_sizes=(8,)), make_buffer(16)
+    state = load_checkpoint(tmp_path, model=restored_model, buffer=restored_buffer)
+    assert state["iteration"] == 5 and len(restored_buffer) == 5
+    torch.testing.assert_close(restored_buffer[:]["observation"], buffer[:]["observation"])
+    for name, tensor in model.state_dict().items():
+        torch.testing.assert_close(restored_model.state_dict()[name], tensor)
+
+    with pytest.raises(FileNotFoundError, match="No complete checkpoint"):
+        find_checkpoint(tmp_path / "checkpoint")
+    with pytest.raises(ValueError, match="observation"):
+        load_checkpoint(tmp_path, model=EnsembleDynamics(6, 2, hidden_sizes=(8,)), buffer=buffer)
+    (find_checkpoint(tmp_path) / "state.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="Corrupt checkpoint"):
+        load_checkpoint(tmp_path, model=restored_model, buffer=restored_buffer)
