@@ -1,0 +1,265 @@
+"""In-hand cube reorientation (paper, Section 5 and Table 2) with the 24-DoF Adroit hand.
+
+A free cube (half size 0.029 m, mass 0.05 kg, as in the original code) rests in the upturned
+palm of the Adroit hand (:func:`~pddm_torchrl.tasks.adroit.hand_scene_spec`); the hand must
+turn it to a goal orientation drawn at the start of each episode. The reward is
+:class:`~pddm_torchrl.rewards.CubeReward`; the cube falling out of the hand ends the episode.
+
+The hand is fixed in the world with its fingers along world ``+y`` and its palm facing world
+``+z``; the goals are rotations about world axes, as seen by someone behind the wrist looking
+along the fingers: *left* / *right* turn the cube about the vertical ``z`` axis (its
+fingertip-facing side swings towards ``-x`` / ``+x``), *up* / *down* turn it about the ``x``
+axis across the palm (its fingertip-facing side tips up / down).
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import torch
+from dm_control.rl import control
+
+from pddm_torchrl.rewards import CubeReward, quaternion_to_rpy
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
+from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
+
+#: Control timestep (s) of Table 2.
+CONTROL_TIMESTEP = 0.1
+#: Cube half size (m) and mass (kg) of the original code.
+CUBE_HALF_SIZE = 0.029
+CUBE_MASS = 0.05
+#: The cube's free joint (and body).
+CUBE = "cube"
+#: Where (m, world frame) the cube is put in at reset before it settles: over the middle of
+#: the palm near the finger roots, 5 mm above its height at rest.
+DROP_IN_POSITION = (-0.01, -0.185, 0.245)
+#: Half-widths of the uniform offsets drawn at reset: of the drop-in ``x`` and ``y`` (m) and of
+#: the cube's initial yaw (rad).
+POSITION_JITTER = 0.004
+YAW_JITTER = 0.1
+#: Seconds of simulation with the zero action that let the cube settle at reset.
+SETTLE_TIME = 1.0
+
+_QUARTER, _EIGHTH = math.pi / 2, math.pi / 4
+#: Goal orientations (roll, pitch, yaw in rad, see :func:`~pddm_torchrl.rewards.quaternion_to_rpy`)
+#: by name.
+GOALS = {
+    "left_90": (0.0, 0.0, _QUARTER),
+    "right_90": (0.0, 0.0, -_QUARTER),
+    "left_45": (0.0, 0.0, _EIGHTH),
+    "right_45": (0.0, 0.0, -_EIGHTH),
+    "up_90": (_QUARTER, 0.0, 0.0),
+    "down_90": (-_QUARTER, 0.0, 0.0),
+    "up_45": (_EIGHTH, 0.0, 0.0),
+    "down_45": (-_EIGHTH, 0.0, 0.0),
+}
+#: The goals of each value of the ``num_goals`` option, drawn uniformly at every reset.
+GOAL_SETS = {2: ("left_90", "right_90"), 8: tuple(GOALS)}
+#: The camera that shows the task (camera 0): in front of the thumb, above the palm.
+CAMERA = "cube"
+_CAMERA_POS = (0.15, -0.36, 0.37)
+_CAMERA_TARGET = (0.0, -0.19, 0.235)
+
+#: Colour of the cube, then of the marks on its faces ``+x, -x, +y, -y, +z, -z`` (its frame).
+_CUBE_COLOUR = (0.25, 0.25, 0.25, 1.0)
+_FACE_COLOURS = (
+    (0.85, 0.15, 0.1, 1.0),
+    (0.95, 0.55, 0.1, 1.0),
+    (0.15, 0.7, 0.2, 1.0),
+    (0.15, 0.35, 0.85, 1.0),
+    (0.95, 0.95, 0.95, 1.0),
+    (0.95, 0.85, 0.1, 1.0),
+)
+_MARK_HALF_SIZE, _MARK_HALF_THICKNESS = 0.022, 0.0005
+
+
+def goal_names(num_goals: int) -> tuple[str, ...]:
+    """The names of the goals of ``num_goals`` (2 or 8); other values raise a ``ValueError``.
+
+    Examples:
+        >>> goal_names(2)
+        ('left_90', 'right_90')
+    """
+    if num_goals not in GOAL_SETS:
+        raise ValueError(
+            f"Unknown num_goals {num_goals!r}; accepted values are {sorted(GOAL_SETS)}."
+        )
+    return GOAL_SETS[num_goals]
+
+
+def look_at_quaternion(position, target) -> np.ndarray:
+    """The quaternion ``(w, x, y, z)`` of a level camera at ``position`` looking at ``target``.
+
+    A MuJoCo camera looks along its ``-z`` axis with ``+y`` up; "level" keeps its ``x`` axis
+    horizontal, so the view direction must not be vertical. ``position`` and ``target`` are
+    world points of shape ``[3]``.
+
+    Examples:
+        >>> look_at_quaternion((0.0, -1.0, 0.0), (0.0, 0.0, 0.0)).round(3)  # along world +y
+        array([0.707, 0.707, 0.   , 0.   ])
+    """
+    backward = np.subtract(position, target, dtype=np.float64)
+    backward /= np.linalg.norm(backward)
+    right = np.cross([0.0, 0.0, 1.0], backward)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError(
+            f"A level camera cannot look straight up or down (from {position} to {target})."
+        )
+    right /= np.linalg.norm(right)
+    up = np.cross(backward, right)
+    quaternion = np.empty(4)
+    mujoco.mju_mat2Quat(quaternion, np.stack([right, up, backward], axis=1).reshape(-1))
+    return quaternion
+
+
+def _add_cube(spec: mujoco.MjSpec) -> None:
+    """A free cube with a coloured mark on each face (marks are visual only and massless)."""
+    body = spec.worldbody.add_body(name=CUBE, pos=list(DROP_IN_POSITION))
+    body.add_freejoint(name=CUBE)
+    body.add_geom(
+        name=CUBE,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[CUBE_HALF_SIZE] * 3,
+        mass=CUBE_MASS,
+        rgba=list(_CUBE_COLOUR),
+    )
+    for face, colour in enumerate(_FACE_COLOURS):
+        axis, sign = divmod(face, 2)
+        centre, size = np.zeros(3), np.full(3, _MARK_HALF_SIZE)
+        centre[axis] = (1.0 - 2.0 * sign) * CUBE_HALF_SIZE
+        size[axis] = _MARK_HALF_THICKNESS
+        body.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=centre.tolist(),
+            size=size.tolist(),
+            rgba=list(colour),
+            contype=0,
+            conaffinity=0,
+            density=0.0,
+        )
+
+
+def cube_scene_spec() -> mujoco.MjSpec:
+    """The Adroit hand scene with the cube, and its camera 0 aimed at the palm.
+
+    Camera 0 (the scene's ``"fixed"`` camera, the default of ``make_env(..., from_pixels=True)``)
+    is moved and renamed :data:`CAMERA`; the scene's other cameras are kept.
+
+    Examples:
+        >>> model = cube_scene_spec().compile()
+        >>> model.nq, model.nv, model.nu, model.camera(0).name
+        (31, 30, 24, 'cube')
+    """
+    spec = hand_scene_spec()
+    _add_cube(spec)
+    camera = spec.worldbody.cameras[0]
+    camera.name = CAMERA
+    camera.pos = list(_CAMERA_POS)
+    camera.quat = look_at_quaternion(_CAMERA_POS, _CAMERA_TARGET).tolist()
+    return spec
+
+
+def yaw_quaternion(yaw: float) -> np.ndarray:
+    """The quaternion ``(w, x, y, z)`` of a rotation by ``yaw`` rad about world ``z``.
+
+    Examples:
+        >>> yaw_quaternion(math.pi).round(3)
+        array([0., 0., 0., 1.])
+    """
+    return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
+
+
+class CubeReorientation(PDDMTask):
+    """Turn a cube in the palm of the Adroit hand to a goal orientation (observation 43, action 24).
+
+    At every reset the goal is drawn uniformly from :data:`GOAL_SETS` ``[num_goals]``, the
+    hand is put at the zero action's pose (every joint at its actuator's mid-range target), the
+    cube is put in at :data:`DROP_IN_POSITION` with its ``x, y`` offset by
+    ``U(-4 mm, 4 mm)`` and its yaw by ``U(-0.1, 0.1)`` rad, and :data:`SETTLE_TIME` seconds are
+    simulated with the zero action so that the first observation shows the cube at rest (the
+    simulation clock is then set back to 0).
+
+    Args:
+        num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right, up,
+            down). Defaults to 2.
+        random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Examples:
+        >>> env = load(num_goals=8, random=0)
+        >>> observation = env.reset().observation
+        >>> bool((observation["goal_rpy"] == env.task.goal_rpy).all())
+        True
+        >>> env.task.goal_name in GOAL_SETS[8]
+        True
+    """
+
+    def __init__(self, num_goals: int = 2, random=None):
+        self.goal_options = goal_names(num_goals)
+        super().__init__(CubeReward(), random=random)
+        self.goal_name = self.goal_options[0]
+
+    @property
+    def goal_rpy(self) -> np.ndarray:
+        """The current goal's roll, pitch, yaw (rad), shape ``[3]``."""
+        return np.array(GOALS[self.goal_name])
+
+    def sample_episode(self, physics) -> None:
+        """Draw the goal, put the hand and the cube in place and let the cube settle."""
+        self.goal_name = self.goal_options[self.random.randint(len(self.goal_options))]
+        mid_range = physics.model.actuator_ctrlrange.mean(axis=1)
+        physics.named.data.qpos[list(HAND_JOINTS)] = mid_range
+        offset = self.random.uniform(-POSITION_JITTER, POSITION_JITTER, size=2)
+        yaw = self.random.uniform(-YAW_JITTER, YAW_JITTER)
+        position = np.asarray(DROP_IN_POSITION) + np.array([*offset, 0.0])
+        physics.named.data.qpos[CUBE] = np.concatenate([position, yaw_quaternion(yaw)])
+        physics.set_control(mid_range)
+        physics.step(int(round(SETTLE_TIME / physics.timestep())))
+        physics.data.time = 0.0
+
+    def observation_pieces(self, physics) -> list[np.ndarray]:
+        """Hand qpos, cube centre, rpy, quaternion, linear and angular velocity, goal rpy.
+
+        The cube's free joint has 7 ``qpos`` entries (centre, quaternion) and 6 ``qvel`` entries
+        (linear velocity in the world frame, angular velocity in the cube's frame): the angular
+        velocity is rotated into the world frame.
+        """
+        qpos, qvel = physics.named.data.qpos, physics.named.data.qvel
+        quaternion = qpos[CUBE][3:]
+        rpy = quaternion_to_rpy(torch.as_tensor(quaternion)).numpy()
+        angular_velocity = np.empty(3)
+        mujoco.mju_rotVecQuat(angular_velocity, qvel[CUBE][3:], quaternion)
+        return [
+            qpos[list(HAND_JOINTS)],
+            qpos[CUBE][:3],
+            rpy,
+            quaternion,
+            qvel[CUBE][:3],
+            angular_velocity,
+            self.goal_rpy,
+        ]
+
+
+def load(*, num_goals: int = 2, random=None) -> control.Environment:
+    """The cube-reorientation dm_control environment (control timestep 0.1 s, Table 2).
+
+    Keyword Args:
+        num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right,
+            up, down). Defaults to 2.
+        random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Examples:
+        >>> env = load(random=0)
+        >>> env.control_timestep()
+        0.1
+        >>> env.reset().observation["cube_quaternion"].shape
+        (4,)
+    """
+    task = CubeReorientation(num_goals=num_goals, random=random)
+    physics = physics_from_spec(cube_scene_spec())
+    return make_control_environment(physics, task, CONTROL_TIMESTEP)
+
+
+#: The reward module of this task.
+REWARD = CubeReward

@@ -1,0 +1,218 @@
+"""Cube reorientation: observation layout, angles, reward values, drops, goals and resets."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from pddm_torchrl.envs import make_env
+from pddm_torchrl.rewards import CUBE_LAYOUT, CubeReward, quaternion_to_rpy
+from pddm_torchrl.tasks import cube
+from pddm_torchrl.tasks.adroit import HAND_JOINTS
+
+REST_HEIGHT = 0.24  # the cube centre's height (m) at rest in the palm, as documented
+
+
+@pytest.fixture(scope="module")
+def env():
+    return cube.load(num_goals=8, random=0)
+
+
+def euler_quaternion(rpy) -> np.ndarray:
+    """MuJoCo's quaternion of extrinsic rotations about x, y, z (an independent conversion)."""
+    quaternion = np.empty(4)
+    mujoco.mju_euler2Quat(quaternion, np.asarray(rpy, dtype=np.float64), "XYZ")
+    return quaternion
+
+
+def cube_observation(rpy=(0.0, 0.0, 0.0), goal=(0.0, 0.0, 0.0), height=REST_HEIGHT):
+    """A cube observation with the given cube angles, goal angles and cube height."""
+    observation = torch.zeros(CUBE_LAYOUT.dim, dtype=torch.float64)
+    observation[CUBE_LAYOUT.slice("cube_rpy")] = torch.tensor(rpy, dtype=torch.float64)
+    observation[CUBE_LAYOUT.slice("goal_rpy")] = torch.tensor(goal, dtype=torch.float64)
+    observation[CUBE_LAYOUT.slice("cube_position")] = torch.tensor([0.0, -0.19, height])
+    return observation
+
+
+def test_layout_fields_and_dimension():
+    assert CUBE_LAYOUT.fields == (
+        ("hand_qpos", 24),
+        ("cube_position", 3),
+        ("cube_rpy", 3),
+        ("cube_quaternion", 4),
+        ("cube_linear_velocity", 3),
+        ("cube_angular_velocity", 3),
+        ("goal_rpy", 3),
+    )
+    assert CUBE_LAYOUT.dim == 43
+
+
+def test_observation_slices_hold_the_physics_state(env):
+    env.reset()
+    physics = env.physics
+    low, high = physics.model.actuator_ctrlrange.T
+    hand = low + np.linspace(0.1, 0.9, 24) * (high - low)
+    quarter_turn_z = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+    physics.named.data.qpos[list(HAND_JOINTS)] = hand
+    physics.named.data.qpos["cube"] = [0.01, -0.2, 0.25, *quarter_turn_z]
+    physics.named.data.qvel["cube"] = [0.1, -0.2, 0.3, 1.0, 0.0, 0.0]  # spin about its own x
+    physics.forward()
+    observation = torch.as_tensor(env.task.flat_observation(physics))
+
+    def field(name):
+        return CUBE_LAYOUT.get(observation, name).numpy()
+
+    np.testing.assert_allclose(field("hand_qpos"), hand)
+    np.testing.assert_allclose(field("cube_position"), [0.01, -0.2, 0.25])
+    np.testing.assert_allclose(field("cube_rpy"), [0.0, 0.0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(field("cube_quaternion"), quarter_turn_z)
+    np.testing.assert_allclose(field("cube_linear_velocity"), [0.1, -0.2, 0.3])
+    # The cube's own x axis points along world y after a quarter turn about z.
+    np.testing.assert_allclose(field("cube_angular_velocity"), [0.0, 1.0, 0.0], atol=1e-12)
+    world_velocity = np.empty(6)  # MuJoCo's (angular, linear) velocity in the world frame
+    mujoco.mj_objectVelocity(
+        physics.model.ptr, physics.data.ptr, mujoco.mjtObj.mjOBJ_BODY,
+        physics.model.name2id("cube", "body"), world_velocity, 0,
+    )  # fmt: skip
+    np.testing.assert_allclose(field("cube_angular_velocity"), world_velocity[:3], atol=1e-12)
+    np.testing.assert_allclose(field("goal_rpy"), cube.GOALS[env.task.goal_name])
+
+
+def test_quaternion_to_rpy_inverts_mujoco_euler_angles():
+    rng = np.random.default_rng(0)
+    rpy = rng.uniform([-3.1, -1.5, -3.1], [3.1, 1.5, 3.1], size=(6, 3))
+    quaternions = torch.as_tensor(np.stack([euler_quaternion(angles) for angles in rpy]))
+    torch.testing.assert_close(quaternion_to_rpy(quaternions), torch.as_tensor(rpy))
+    torch.testing.assert_close(quaternion_to_rpy(-quaternions), torch.as_tensor(rpy))
+    assert quaternion_to_rpy(quaternions.reshape(2, 3, 4)).shape == (2, 3, 3)
+
+
+@pytest.mark.parametrize(
+    ("goal", "face_normal"),
+    [
+        ("left_90", (-1.0, 0.0, 0.0)),
+        ("right_90", (1.0, 0.0, 0.0)),
+        ("up_90", (0.0, 0.0, 1.0)),
+        ("down_90", (0.0, 0.0, -1.0)),
+        ("left_45", (-math.sqrt(0.5), math.sqrt(0.5), 0.0)),
+        ("down_45", (0.0, math.sqrt(0.5), -math.sqrt(0.5))),
+    ],
+)
+def test_goals_turn_the_fingertip_face_as_named(goal, face_normal):
+    # The face looking along the fingers (world +y) at the identity orientation.
+    turned = np.empty(3)
+    mujoco.mju_rotVecQuat(turned, np.array([0.0, 1.0, 0.0]), euler_quaternion(cube.GOALS[goal]))
+    np.testing.assert_allclose(turned, face_normal, atol=1e-12)
+
+
+def test_reward_hand_computed_values():
+    reward = CubeReward()
+    goal = (0.0, 0.0, math.pi / 2)
+    observations = torch.stack(
+        [
+            cube_observation(rpy=goal, goal=goal),  # at the goal
+            cube_observation(rpy=(0.1, -0.2, math.pi / 2 + 0.2), goal=goal),  # ||e|| = 0.3
+            cube_observation(rpy=(0.0, 0.0, 3.1), goal=(0.0, 0.0, -3.1)),  # wraps: 2 pi - 6.2
+            cube_observation(rpy=goal, goal=goal, height=0.139),  # dropped, at the goal
+            cube_observation(rpy=(0.3, 0.0, 0.0), height=0.139),  # dropped, ||e|| = 0.3
+            cube_observation(height=0.141),  # low, but not dropped
+        ]
+    )
+    r, terminated = reward.compute(observations, torch.zeros(6, 24, dtype=torch.float64))
+    wrapped = 2.0 * math.pi - 6.2
+    expected = [0.0, -2.1, -7.0 * wrapped, -1000.0, -1002.1, 0.0]
+    torch.testing.assert_close(r, torch.tensor(expected, dtype=torch.float64))
+    assert terminated.tolist() == [False, False, False, True, True, False]
+    assert reward.success(observations).tolist() == [True, False, True, False, False, True]
+
+
+def test_success_threshold_bounds_the_orientation_error():
+    observations = torch.stack(
+        [cube_observation(rpy=(error, 0.0, 0.0)) for error in (0.19, 0.21, 0.24, 0.26)]
+    )
+    assert CubeReward().success(observations).tolist() == [True, True, True, False]
+    assert CubeReward(success_threshold=0.2).success(observations).tolist() == [
+        True, False, False, False,
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="success_threshold"):
+        CubeReward(success_threshold=0.0)
+
+
+def test_reward_is_batched_over_the_planner_shape():
+    observations = torch.randn(700, 7, 3, CUBE_LAYOUT.dim)
+    reward, terminated = CubeReward().compute(observations, torch.zeros(24))
+    assert reward.shape == terminated.shape == (700, 7, 3)
+    row_reward, row_terminated = CubeReward().compute(observations[5, 6], torch.zeros(24))
+    torch.testing.assert_close(reward[5, 6], row_reward)
+    assert torch.equal(terminated[5, 6], row_terminated)
+
+
+def test_reset_puts_the_cube_at_rest_in_the_palm_and_zero_actions_keep_it(env):
+    for _ in range(3):
+        first = env.reset().observation
+        assert abs(first["cube_position"][2] - REST_HEIGHT) < 0.005
+        assert abs(first["cube_position"][2] - 0.1 - CubeReward.drop_height) < 0.005
+        assert np.abs(first["cube_linear_velocity"]).max() < 0.01
+        assert np.abs(first["cube_rpy"][:2]).max() < 0.25  # lies nearly flat
+        for _ in range(20):
+            step = env.step(np.zeros(24))
+            assert step.discount == 1.0
+        moved = step.observation["cube_position"] - first["cube_position"]
+        assert np.linalg.norm(moved) < 0.01
+
+
+def test_small_random_actions_do_not_drop_the_cube_at_once(env):
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        env.reset()
+        for _ in range(5):
+            assert env.step(rng.normal(0.0, 0.3, size=24)).discount == 1.0
+
+
+def test_drop_terminates_the_torchrl_episode():
+    torchrl_env = make_env("cube", seed=0)
+    tensordict = torchrl_env.reset()
+    physics = torchrl_env.base_env._env.physics
+    physics.named.data.qpos["cube"] = [0.3, 0.0, 0.03, 1.0, 0.0, 0.0, 0.0]  # on the table
+    tensordict["action"] = torch.zeros(24)
+    tensordict = torchrl_env.step(tensordict)
+    assert tensordict["next", "terminated"].item()
+    assert tensordict["next", "done"].item()
+    assert tensordict["next", "reward"].item() <= -1000.0
+
+
+@pytest.mark.parametrize("num_goals", [2, 8])
+def test_each_reset_draws_a_goal_of_its_set_before_the_first_observation(num_goals):
+    env = cube.load(num_goals=num_goals, random=1)
+    names = []
+    for _ in range(10 if num_goals == 2 else 40):
+        observation = env.reset().observation
+        names.append(env.task.goal_name)
+        np.testing.assert_array_equal(observation["goal_rpy"], cube.GOALS[names[-1]])
+    assert set(names) == set(cube.GOAL_SETS[num_goals])
+    assert any(previous != name for previous, name in zip(names[:-1], names[1:], strict=True))
+
+
+def test_bad_num_goals_raise_a_clear_error():
+    with pytest.raises(ValueError, match=r"num_goals 3.*\[2, 8\]"):
+        cube.load(num_goals=3)
+    with pytest.raises(ValueError, match="num_goals"):
+        make_env("cube", num_goals="8")
+
+
+def test_camera_0_shows_the_cube(env):
+    env.reset()
+    segmentation = env.physics.render(64, 64, camera_id=0, segmentation=True)
+    cube_geoms = np.flatnonzero(
+        env.physics.model.geom_bodyid == env.physics.model.name2id("cube", "body")
+    )
+    on_cube = np.isin(segmentation[..., 0], cube_geoms)
+    assert env.physics.model.id2name(0, "camera") == cube.CAMERA
+    assert on_cube.mean() > 0.05
+
+
+def test_look_at_rejects_a_vertical_view():
+    with pytest.raises(ValueError, match="straight up or down"):
+        cube.look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
