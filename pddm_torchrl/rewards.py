@@ -102,8 +102,8 @@ class TaskReward(TensorDictModuleBase):
         return self.success(next_observations[..., -1, :]) & ~terminated.any(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(self.in_keys[0])
-        next_observation = tensordict.get(self.in_keys[1])
+        action = tensordict[self.in_keys[0]]  # indexing raises KeyError; .get returns None
+        next_observation = tensordict[self.in_keys[1]]
         reward, terminated = self.compute(next_observation, action)
         tensordict.set(self.out_keys[0], reward.unsqueeze(-1))
         tensordict.set(self.out_keys[1], terminated.unsqueeze(-1))
@@ -111,3 +111,493 @@ class TaskReward(TensorDictModuleBase):
 
 
 # ---- task rewards: one section a task, each beside its observation layout ----
+
+
+# ---- valve ----
+
+#: Observation of the valve task (21 values, ``docs/tasks.md``): the claw's joint angles (rad)
+#: and velocities (rad/s) in ``CLAW_JOINTS`` order, the valve angle (rad, not wrapped), its
+#: angular velocity (rad/s) and the goal angle (rad, in ``[-pi, pi]``).
+VALVE_LAYOUT = ObservationLayout(
+    [
+        ("claw_qpos", 9),
+        ("claw_qvel", 9),
+        ("valve_angle", 1),
+        ("valve_velocity", 1),
+        ("goal_angle", 1),
+    ]
+)
+
+
+def wrapped_angle_difference(angle: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``angle - reference`` wrapped to ``(-pi, pi]`` with ``atan2`` (the valve's ``d``).
+
+    Args:
+        angle (Tensor): any shape.
+        reference (Tensor): broadcastable with ``angle``.
+
+    Returns:
+        Tensor: the broadcast shape of the inputs.
+
+    Examples:
+        >>> import torch
+        >>> wrapped_angle_difference(torch.tensor([3.0]), torch.tensor([-3.0]))
+        tensor([-0.2832])
+    """
+    difference = angle - reference
+    return torch.atan2(torch.sin(difference), torch.cos(difference))
+
+
+class ValveReward(TaskReward):
+    """Valve turning reward (paper, Table 2), with no drops.
+
+    With ``d`` the valve angle minus the goal angle, wrapped to ``(-pi, pi]``:
+
+    ``r = -10 |d| + 1(|d| < 0.25) + 10 * 1(|d| < 0.1)``
+
+    and ``terminated`` is always ``False``. A step succeeds when ``|d| < 0.1`` rad (the large
+    bonus's threshold); an episode succeeds when its last step does (the default rule).
+
+    Keyword Args:
+        observation_key, action_key, reward_key, terminated_key (NestedKey): as in
+            :class:`TaskReward`.
+
+    Examples:
+        >>> import torch
+        >>> reward = ValveReward()
+        >>> observation = torch.zeros(2, 21)
+        >>> observation[:, VALVE_LAYOUT.slice("valve_angle")] = torch.tensor([[0.05], [1.0]])
+        >>> r, terminated = reward.compute(observation, torch.zeros(2, 9))
+        >>> r
+        tensor([ 10.5000, -10.0000])
+        >>> terminated
+        tensor([False, False])
+        >>> reward.success(observation)
+        tensor([ True, False])
+    """
+
+    layout = VALVE_LAYOUT
+    action_dim = 9
+    #: Weight of ``|d|`` (rad) in the reward.
+    error_weight = 10.0
+    #: The small bonus and its threshold on ``|d|`` (rad).
+    near_bonus, near_threshold = 1.0, 0.25
+    #: The large bonus and its threshold on ``|d|`` (rad), also the success threshold.
+    goal_bonus, goal_threshold = 10.0, 0.1
+
+    def angle_error(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``|d|``, the wrapped valve-to-goal angle error (rad), shape ``[*B]``."""
+        angle = self.layout.get(next_observation, "valve_angle").squeeze(-1)
+        goal = self.layout.get(next_observation, "goal_angle").squeeze(-1)
+        return wrapped_angle_difference(angle, goal).abs()
+
+    def _compute(
+        self, next_observation: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table 2's valve reward of ``next_observation`` ``[*B, 21]``; never terminated."""
+        error = self.angle_error(next_observation)
+        near = (error < self.near_threshold).to(error.dtype)
+        at_goal = (error < self.goal_threshold).to(error.dtype)
+        reward = -self.error_weight * error + self.near_bonus * near + self.goal_bonus * at_goal
+        return reward, torch.zeros_like(error, dtype=torch.bool)
+
+    def success(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``|d| < 0.1`` rad, bool of shape ``[*B]``."""
+        return self.angle_error(next_observation) < self.goal_threshold
+
+
+# ---- baoding ----
+
+#: Observation of the baoding task (40 values, ``docs/tasks.md``): the hand's joint angles (rad)
+#: in ``HAND_JOINTS`` order, then per ball its centre (m) and linear velocity (m/s), both in
+#: the world frame, then each ball's target centre in the horizontal plane (m, world x and y).
+BAODING_LAYOUT = ObservationLayout(
+    [
+        ("hand_qpos", 24),
+        ("ball1_position", 3),
+        ("ball1_velocity", 3),
+        ("ball2_position", 3),
+        ("ball2_velocity", 3),
+        ("target1_xy", 2),
+        ("target2_xy", 2),
+    ]
+)
+
+
+class BaodingReward(TaskReward):
+    """Baoding balls reward (paper, Table 2): both balls track their rotating targets.
+
+    With ``p_i`` the centre of ball ``i`` and ``g_i`` its target (the observed target ``x, y``
+    at the fixed height :attr:`target_height`):
+
+    ``r = -5 (||p_1 - g_1|| + ||p_2 - g_2||) - 500 * 1(drop)``
+
+    where a drop is a ball centre below :attr:`drop_height`; a drop sets ``terminated``. A step
+    succeeds when both balls are within :attr:`success_distance` of their targets; an episode
+    succeeds when no ball dropped and at least :attr:`success_fraction` of its steps succeed.
+
+    Keyword Args:
+        observation_key, action_key, reward_key, terminated_key (NestedKey): as in
+            :class:`TaskReward`.
+
+    Examples:
+        >>> import torch
+        >>> reward = BaodingReward()
+        >>> observation = torch.zeros(2, 40)
+        >>> observation[:, [26, 32]] = 0.232  # both balls at the targets' height
+        >>> observation[:, 30] = 0.01  # ball 2 is 1 cm from its target (0, 0, 0.232)
+        >>> observation[1, 26] = 0.1  # ball 1 fell 0.132 m below its target
+        >>> r, terminated = reward.compute(observation, torch.zeros(2, 24))
+        >>> r[0], r[1]
+        (tensor(-0.0500), tensor(-500.7100))
+        >>> terminated
+        tensor([False,  True])
+        >>> reward.success(observation)
+        tensor([ True, False])
+    """
+
+    layout = BAODING_LAYOUT
+    action_dim = 24
+    #: Weight of the summed ball-to-target distances (m) in the reward.
+    distance_weight = 5.0
+    #: Penalty of a drop.
+    drop_penalty = 500.0
+    #: Height (m, world z) of the targets: the mean height of the two ball centres at rest.
+    target_height = 0.232
+    #: A ball whose centre is below this height (m, world z; 8 cm below rest) has dropped.
+    drop_height = 0.15
+    #: A step succeeds when both balls are closer than this (m) to their targets.
+    success_distance = 0.02
+    #: An episode succeeds when at least this fraction of its steps succeed (and none dropped).
+    success_fraction = 0.5
+
+    def ball_positions(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """The two ball centres, shape ``[*B, 2, 3]``."""
+        return torch.stack(
+            [
+                self.layout.get(next_observation, "ball1_position"),
+                self.layout.get(next_observation, "ball2_position"),
+            ],
+            dim=-2,
+        )
+
+    def target_distances(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``||p_i - g_i||`` (m) of each ball, shape ``[*B, 2]``."""
+        targets_xy = torch.stack(
+            [
+                self.layout.get(next_observation, "target1_xy"),
+                self.layout.get(next_observation, "target2_xy"),
+            ],
+            dim=-2,
+        )
+        heights = torch.full_like(targets_xy[..., :1], self.target_height)
+        targets = torch.cat([targets_xy, heights], dim=-1)
+        return torch.linalg.vector_norm(self.ball_positions(next_observation) - targets, dim=-1)
+
+    def dropped(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Whether a ball's centre is below :attr:`drop_height`, bool of shape ``[*B]``."""
+        return (self.ball_positions(next_observation)[..., 2] < self.drop_height).any(-1)
+
+    def _compute(
+        self, next_observation: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table 2's baoding reward of ``next_observation`` ``[*B, 40]``; a drop terminates."""
+        distance = self.target_distances(next_observation).sum(-1)
+        dropped = self.dropped(next_observation)
+        reward = -self.distance_weight * distance - self.drop_penalty * dropped.to(distance.dtype)
+        return reward, dropped
+
+    def success(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Both balls within :attr:`success_distance` of their targets, bool of shape ``[*B]``."""
+        return (self.target_distances(next_observation) < self.success_distance).all(-1)
+
+    def episode_success(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> torch.Tensor:
+        """No drop and at least :attr:`success_fraction` of the steps succeed.
+
+        Args:
+            next_observations (Tensor): shape ``[*B, T, 40]``.
+            terminated (Tensor): bool, shape ``[*B, T]`` or ``[*B, T, 1]``.
+
+        Returns:
+            Tensor: bool, shape ``[*B]``.
+        """
+        terminated = terminated.reshape(next_observations.shape[:-1])
+        fraction = self.success(next_observations).to(next_observations.dtype).mean(-1)
+        return (fraction >= self.success_fraction) & ~terminated.any(-1)
+
+
+# ---- cube ----
+
+#: Observation of the cube task (43 values, ``docs/tasks.md``): the hand's joint angles (rad) in
+#: ``HAND_JOINTS`` order, the cube centre (m), its roll-pitch-yaw angles (rad, see
+#: :func:`quaternion_to_rpy`), its unit quaternion ``(w, x, y, z)``, its linear (m/s) and angular
+#: (rad/s) velocities, then the goal's roll-pitch-yaw angles (rad); all in the world frame.
+CUBE_LAYOUT = ObservationLayout(
+    [
+        ("hand_qpos", 24),
+        ("cube_position", 3),
+        ("cube_rpy", 3),
+        ("cube_quaternion", 4),
+        ("cube_linear_velocity", 3),
+        ("cube_angular_velocity", 3),
+        ("goal_rpy", 3),
+    ]
+)
+
+
+def quaternion_to_rpy(quaternion: torch.Tensor) -> torch.Tensor:
+    """Roll, pitch, yaw of unit quaternions ``(w, x, y, z)``: the cube's ``rpy`` of Table 2.
+
+    The angles are extrinsic rotations about the world ``x``, ``y`` and ``z`` axes, in that
+    order (``R = Rz(yaw) Ry(pitch) Rx(roll)``); roll and yaw lie in ``(-pi, pi]``, pitch in
+    ``[-pi/2, pi/2]``. The representation is singular at ``pitch = +-pi/2`` (a quarter turn about
+    ``y``, the axis along the fingers), which no goal of the task comes near.
+
+    Args:
+        quaternion (Tensor): shape ``[*B, 4]``, ``q`` and ``-q`` give the same angles.
+
+    Returns:
+        Tensor: shape ``[*B, 3]``.
+
+    Examples:
+        >>> import math, torch
+        >>> half = math.pi / 4  # a quarter turn about z
+        >>> quaternion_to_rpy(torch.tensor([math.cos(half), 0.0, 0.0, math.sin(half)]))
+        tensor([0.0000, 0.0000, 1.5708])
+    """
+    w, x, y, z = quaternion.unbind(-1)
+    roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = torch.asin((2.0 * (w * y - x * z)).clamp(-1.0, 1.0))
+    yaw = torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return torch.stack([roll, pitch, yaw], dim=-1)
+
+
+class CubeReward(TaskReward):
+    """In-hand cube reorientation reward (paper, Table 2).
+
+    With ``e`` the cube's roll-pitch-yaw angles minus the goal's, each wrapped to ``(-pi, pi]``
+    (so that a yaw of ``pi - 0.01`` is ``0.02`` rad from a yaw of ``-pi + 0.01``):
+
+    ``r = -7 ||e|| - 1000 * 1(drop)``
+
+    where a drop is the cube centre below :attr:`drop_height`; a drop sets ``terminated``. A
+    step succeeds when the cube has not dropped and ``||e|| <`` :attr:`success_threshold`; an
+    episode succeeds when it has no drop and its last step succeeds (the default rule).
+
+    Keyword Args:
+        success_threshold (float): the orientation error ``||e||`` (rad) under which a step
+            succeeds. Defaults to ``0.25`` (about 14 degrees).
+        observation_key, action_key, reward_key, terminated_key (NestedKey): as in
+            :class:`TaskReward`.
+
+    Examples:
+        >>> import torch
+        >>> reward = CubeReward()
+        >>> observation = torch.zeros(3, 43)
+        >>> observation[:, 26] = 0.24  # the cube centre's height at rest
+        >>> observation[:, 40:43] = torch.tensor([0.0, 0.0, 1.0])  # goal: yaw 1 rad
+        >>> observation[0, 29] = 1.0  # cube yaw 1 rad: at the goal
+        >>> observation[2, 26] = 0.03  # cube on the table
+        >>> r, terminated = reward.compute(observation, torch.zeros(3, 24))
+        >>> torch.allclose(r, torch.tensor([0.0, -7.0, -1007.0]))
+        True
+        >>> terminated
+        tensor([False, False,  True])
+        >>> reward.success(observation)
+        tensor([ True, False, False])
+    """
+
+    layout = CUBE_LAYOUT
+    action_dim = 24
+    #: Weight of the orientation error ``||e||`` (rad) in the reward.
+    orientation_weight = 7.0
+    #: Penalty of a drop.
+    drop_penalty = 1000.0
+    #: A cube whose centre is below this height (m, world z) has dropped: 0.1 m below the
+    #: centre's height at rest in the palm (0.24 m).
+    drop_height = 0.14
+
+    def __init__(self, *, success_threshold: float = 0.25, **keys):
+        if not success_threshold > 0.0:
+            raise ValueError(
+                f"success_threshold must be a positive angle (rad), got {success_threshold!r}."
+            )
+        super().__init__(**keys)
+        self.success_threshold = float(success_threshold)
+
+    def orientation_error(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``||e||``, the wrapped roll-pitch-yaw error to the goal (rad), shape ``[*B]``."""
+        rpy = self.layout.get(next_observation, "cube_rpy")
+        goal = self.layout.get(next_observation, "goal_rpy")
+        return torch.linalg.vector_norm(wrapped_angle_difference(rpy, goal), dim=-1)
+
+    def dropped(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Whether the cube centre is below :attr:`drop_height`, bool of shape ``[*B]``."""
+        return self.layout.get(next_observation, "cube_position")[..., 2] < self.drop_height
+
+    def _compute(
+        self, next_observation: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table 2's cube reward of ``next_observation`` ``[*B, 43]``; a drop terminates."""
+        error = self.orientation_error(next_observation)
+        dropped = self.dropped(next_observation)
+        reward = -self.orientation_weight * error - self.drop_penalty * dropped.to(error.dtype)
+        return reward, dropped
+
+    def success(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """No drop and ``||e|| <`` :attr:`success_threshold`, bool of shape ``[*B]``."""
+        error = self.orientation_error(next_observation)
+        return (error < self.success_threshold) & ~self.dropped(next_observation)
+
+
+# ---- handwriting ----
+
+#: Observation of the handwriting task (48 values, ``docs/tasks.md``): the hand's joint angles
+#: (rad) in ``HAND_JOINTS`` order; the pencil tip's writing point (m, paper frame: ``x, y`` from
+#: the paper's centre, ``z`` its height above the paper's surface); the pencil's axis (unit
+#: vector from tip to top, world frame); the tip's linear velocity (m/s) and the pencil's
+#: angular velocity (rad/s), world frame; the target (m, paper ``x, y``) the reward compares
+#: the tip with; the next 5 stroke points (m, paper ``x, y``, flattened in order).
+HANDWRITING_LAYOUT = ObservationLayout(
+    [
+        ("hand_qpos", 24),
+        ("tip_position", 3),
+        ("pencil_axis", 3),
+        ("tip_velocity", 3),
+        ("pencil_angular_velocity", 3),
+        ("target", 2),
+        ("upcoming_targets", 10),
+    ]
+)
+
+
+class HandwritingReward(TaskReward):
+    """Handwriting reward (paper, Table 2): the pencil tip follows the stroke on the paper.
+
+    With ``p`` the tip's writing point (paper frame, ``p_z`` its height above the paper), ``g``
+    the target and ``u`` the pencil's axis (unit, tip to top):
+
+    ``r = -100 ||p_xy - g|| - 20 |p_z| - 10 * 1(forward tipping > 0)``
+
+    where the forward tipping is ``u . f`` with ``f`` = :attr:`forward_direction`, a horizontal unit
+    vector: the pencil rests leaning 30 degrees towards ``-f`` (world ``-x`` and ``+y``, onto
+    the index finger), and tips forward when its axis passes vertical towards ``f``, away from
+    the finger that supports it. The pencil has dropped (it left the
+    grasp) when its axis is more than 60 degrees from vertical (``u_z <`` :attr:`drop_axis_z`),
+    its tip is off the
+    paper (``|p_x|`` or ``|p_y|`` over :attr:`paper_half_side`) or more than
+    :attr:`drop_height` above it; a drop sets ``terminated`` (Table 2 has no drop penalty).
+    A step succeeds when ``||p_xy - g|| <`` :attr:`success_distance` and the tip touches the
+    paper (``|p_z| <`` :attr:`success_height`); an episode succeeds when it has no drop, its
+    mean tracking error is below :attr:`success_distance` and its mean ``|p_z|`` below
+    :attr:`success_height`.
+
+    Keyword Args:
+        observation_key, action_key, reward_key, terminated_key (NestedKey): as in
+            :class:`TaskReward`.
+
+    Examples:
+        >>> import torch
+        >>> reward = HandwritingReward()
+        >>> observation = torch.zeros(3, 48)
+        >>> observation[:, 27:30] = torch.tensor([-0.433, 0.25, 0.866])  # resting lean
+        >>> observation[0, 26] = 0.001  # tip 1 mm above the paper
+        >>> observation[1, 24] = 0.01  # tip 1 cm from the target
+        >>> observation[2, 27:30] = torch.tensor([0.433, -0.25, 0.866])  # tipped forward
+        >>> r, terminated = reward.compute(observation, torch.zeros(3, 24))
+        >>> r
+        tensor([ -0.0200,  -1.0000, -10.0000])
+        >>> terminated
+        tensor([False, False, False])
+        >>> reward.success(observation)
+        tensor([ True, False,  True])
+    """
+
+    layout = HANDWRITING_LAYOUT
+    action_dim = 24
+    #: Weight of the tip-to-target distance (m) in the reward.
+    distance_weight = 100.0
+    #: Weight of the tip's height above the paper (m) in the reward.
+    height_weight = 20.0
+    #: Penalty of a forward-tipping pencil.
+    tipping_penalty = 10.0
+    #: The horizontal unit vector (world frame) of forward tipping, ``(cos, sin)(-30 deg)``: the
+    #: opposite of the pencil's resting lean, which is towards the thumb (``-x``) and the
+    #: fingertips (``+y``).
+    forward_direction = (0.8660254037844386, -0.5, 0.0)
+    #: A pencil whose axis has a vertical component under this (60 degrees from vertical) has
+    #: dropped.
+    drop_axis_z = 0.5
+    #: Half the side (m) of the square paper: a tip outside it has dropped.
+    paper_half_side = 0.1
+    #: A tip more than this far above the paper (m) has dropped.
+    drop_height = 0.05
+    #: Tracking distance (m) under which a step succeeds (and the episode's mean must lie).
+    success_distance = 0.01
+    #: Tip height (m) under which the tip touches the paper.
+    success_height = 0.003
+    #: Number of stroke points after the target in the observation.
+    preview_steps = 5
+
+    def tracking_error(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``||p_xy - g||`` (m), shape ``[*B]``."""
+        tip_xy = self.layout.get(next_observation, "tip_position")[..., :2]
+        target = self.layout.get(next_observation, "target")
+        return torch.linalg.vector_norm(tip_xy - target, dim=-1)
+
+    def tip_height(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``|p_z|``, the tip's distance from the paper's surface (m), shape ``[*B]``."""
+        return self.layout.get(next_observation, "tip_position")[..., 2].abs()
+
+    def forward_tipping(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``u . f``, the pencil axis' lean towards :attr:`forward_direction`, shape ``[*B]``."""
+        axis = self.layout.get(next_observation, "pencil_axis")
+        forward_x, forward_y, forward_z = self.forward_direction
+        return axis[..., 0] * forward_x + axis[..., 1] * forward_y + axis[..., 2] * forward_z
+
+    def dropped(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Whether the pencil left the grasp (see the class docstring), bool of shape ``[*B]``."""
+        axis = self.layout.get(next_observation, "pencil_axis")
+        tip = self.layout.get(next_observation, "tip_position")
+        fallen = axis[..., 2] < self.drop_axis_z
+        off_paper = (tip[..., :2].abs() > self.paper_half_side).any(-1)
+        lifted = tip[..., 2] > self.drop_height
+        return fallen | off_paper | lifted
+
+    def _compute(
+        self, next_observation: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table 2's handwriting reward of ``next_observation`` ``[*B, 48]``; a drop terminates."""
+        error = self.tracking_error(next_observation)
+        tipping = (self.forward_tipping(next_observation) > 0).to(error.dtype)
+        reward = (
+            -self.distance_weight * error
+            - self.height_weight * self.tip_height(next_observation)
+            - self.tipping_penalty * tipping
+        )
+        return reward, self.dropped(next_observation)
+
+    def success(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Tip within :attr:`success_distance` of the target and touching the paper, ``[*B]``."""
+        on_paper = self.tip_height(next_observation) < self.success_height
+        return (self.tracking_error(next_observation) < self.success_distance) & on_paper
+
+    def episode_success(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> torch.Tensor:
+        """No drop, mean tracking error under :attr:`success_distance` and mean ``|p_z|`` under
+        :attr:`success_height`: the tip followed the stroke on the paper.
+
+        Args:
+            next_observations (Tensor): shape ``[*B, T, 48]``.
+            terminated (Tensor): bool, shape ``[*B, T]`` or ``[*B, T, 1]``.
+
+        Returns:
+            Tensor: bool, shape ``[*B]``.
+        """
+        terminated = terminated.reshape(next_observations.shape[:-1])
+        followed = self.tracking_error(next_observations).mean(-1) < self.success_distance
+        on_paper = self.tip_height(next_observations).mean(-1) < self.success_height
+        return followed & on_paper & ~terminated.any(-1)
