@@ -313,7 +313,7 @@ def test_camera_zero_shows_both_balls_and_scene_cameras_are_kept(env):
     model = env.physics.model
     assert model.camera(0).name == baoding.CAMERA
     scene = hand_scene_spec().compile()
-    for index in range(scene.ncam):
+    for index in range(1, scene.ncam):  # camera 0 became the task camera
         kept = model.camera(scene.camera(index).name)
         np.testing.assert_allclose(kept.pos, scene.cam_pos[index], atol=1e-9)
         np.testing.assert_allclose(kept.quat, scene.cam_quat[index], atol=1e-6)

@@ -10,7 +10,7 @@ import torch
 from pddm_torchrl.envs import make_env
 from pddm_torchrl.rewards import CUBE_LAYOUT, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks import cube
-from pddm_torchrl.tasks.adroit import HAND_JOINTS
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, look_at_quaternion
 
 REST_HEIGHT = 0.24  # the cube centre's height (m) at rest in the palm, as documented
 
@@ -215,4 +215,4 @@ def test_camera_0_shows_the_cube(env):
 
 def test_look_at_rejects_a_vertical_view():
     with pytest.raises(ValueError, match="straight up or down"):
-        cube.look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+        look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))

@@ -13,6 +13,7 @@ import importlib.util
 import pathlib
 
 import mujoco
+import numpy as np
 
 #: The hand's 24 joints in model order; each has a position actuator named ``A_<joint>``.
 HAND_JOINTS = (
@@ -50,3 +51,40 @@ def hand_scene_spec() -> mujoco.MjSpec:
         spec.delete(spec.body(name))
     spec.delete(spec.site("eps_ball"))
     return spec
+
+
+def look_at_quaternion(position, target) -> np.ndarray:
+    """The quaternion ``(w, x, y, z)`` of a level camera at ``position`` looking at ``target``.
+
+    A MuJoCo camera looks along its ``-z`` axis with ``+y`` up; "level" keeps its ``x`` axis
+    horizontal, so the view direction must not be vertical. ``position`` and ``target`` are
+    world points of shape ``[3]``.
+
+    Examples:
+        >>> look_at_quaternion((0.0, -1.0, 0.0), (0.0, 0.0, 0.0)).round(3)  # along world +y
+        array([0.707, 0.707, 0.   , 0.   ])
+    """
+    backward = np.subtract(position, target, dtype=np.float64)
+    backward /= np.linalg.norm(backward)
+    right = np.cross([0.0, 0.0, 1.0], backward)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError(
+            f"A level camera cannot look straight up or down (from {position} to {target})."
+        )
+    right /= np.linalg.norm(right)
+    up = np.cross(backward, right)
+    quaternion = np.empty(4)
+    mujoco.mju_mat2Quat(quaternion, np.stack([right, up, backward], axis=1).reshape(-1))
+    return quaternion
+
+
+def aim_first_camera(spec: mujoco.MjSpec, name: str, position, target) -> None:
+    """Turn the scene's camera 0 (its ``"fixed"`` camera) into the task camera ``name``.
+
+    Camera 0 is what ``make_env(..., from_pixels=True)`` renders by default; it is moved to
+    ``position`` and aimed (level) at ``target``. The scene's other cameras are kept.
+    """
+    camera = spec.worldbody.cameras[0]
+    camera.name = name
+    camera.pos = list(position)
+    camera.quat = look_at_quaternion(position, target).tolist()

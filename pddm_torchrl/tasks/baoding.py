@@ -24,7 +24,7 @@ import torch
 from dm_control.rl import control
 
 from pddm_torchrl.rewards import BAODING_LAYOUT, BaodingReward
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, aim_first_camera, hand_scene_spec
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
 
 #: Control timestep (s) of Table 2.
@@ -56,7 +56,8 @@ START_JITTER = 0.002
 #: The camera that shows the task (camera 0): above the wrist, looking down at the palm.
 CAMERA = "baoding"
 _CAMERA_POS = (-0.015, -0.356, 0.49)
-_CAMERA_QUAT = (math.cos(math.pi / 12), math.sin(math.pi / 12), 0.0, 0.0)  # 30 deg about x
+#: The palm point the camera looks at: 30 degrees from the vertical, towards the fingers.
+_CAMERA_TARGET = (-0.015, -0.356 + 0.258 * math.tan(math.pi / 6), 0.232)
 
 _BALL_COLOURS = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
 #: Height (m) above the target height at which the scene places the balls before they settle.
@@ -132,29 +133,6 @@ def swap_balls(observation: torch.Tensor) -> torch.Tensor:
     return torch.cat([BAODING_LAYOUT.get(observation, name) for name in order], dim=-1)
 
 
-def _add_first_camera(spec: mujoco.MjSpec, name: str, pos, quat) -> None:
-    """Add a world camera and re-add the scene's world cameras after it, so it is camera 0.
-
-    The re-added cameras keep their names and their compiled (world) poses and field of view.
-    """
-    model = spec.compile()
-    scene_cameras = []
-    for camera in spec.worldbody.cameras:
-        compiled = model.camera(camera.name)
-        scene_cameras.append(
-            {
-                "name": camera.name,
-                "pos": compiled.pos.copy(),
-                "quat": compiled.quat.copy(),
-                "fovy": camera.fovy,
-            }
-        )
-        spec.delete(camera)
-    spec.worldbody.add_camera(name=name, pos=list(pos), quat=list(quat))
-    for camera in scene_cameras:
-        spec.worldbody.add_camera(**camera)
-
-
 def baoding_scene_spec() -> mujoco.MjSpec:
     """The Adroit hand scene with the two balls, the target markers and the task camera.
 
@@ -182,7 +160,7 @@ def baoding_scene_spec() -> mujoco.MjSpec:
             contype=0,
             conaffinity=0,
         )
-    _add_first_camera(spec, CAMERA, _CAMERA_POS, _CAMERA_QUAT)
+    aim_first_camera(spec, CAMERA, _CAMERA_POS, _CAMERA_TARGET)
     return spec
 
 

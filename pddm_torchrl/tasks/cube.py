@@ -22,7 +22,7 @@ import torch
 from dm_control.rl import control
 
 from pddm_torchrl.rewards import CubeReward, quaternion_to_rpy
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, aim_first_camera, hand_scene_spec
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
 
 #: Control timestep (s) of Table 2.
@@ -89,31 +89,6 @@ def goal_names(num_goals: int) -> tuple[str, ...]:
     return GOAL_SETS[num_goals]
 
 
-def look_at_quaternion(position, target) -> np.ndarray:
-    """The quaternion ``(w, x, y, z)`` of a level camera at ``position`` looking at ``target``.
-
-    A MuJoCo camera looks along its ``-z`` axis with ``+y`` up; "level" keeps its ``x`` axis
-    horizontal, so the view direction must not be vertical. ``position`` and ``target`` are
-    world points of shape ``[3]``.
-
-    Examples:
-        >>> look_at_quaternion((0.0, -1.0, 0.0), (0.0, 0.0, 0.0)).round(3)  # along world +y
-        array([0.707, 0.707, 0.   , 0.   ])
-    """
-    backward = np.subtract(position, target, dtype=np.float64)
-    backward /= np.linalg.norm(backward)
-    right = np.cross([0.0, 0.0, 1.0], backward)
-    if np.linalg.norm(right) < 1e-9:
-        raise ValueError(
-            f"A level camera cannot look straight up or down (from {position} to {target})."
-        )
-    right /= np.linalg.norm(right)
-    up = np.cross(backward, right)
-    quaternion = np.empty(4)
-    mujoco.mju_mat2Quat(quaternion, np.stack([right, up, backward], axis=1).reshape(-1))
-    return quaternion
-
-
 def _add_cube(spec: mujoco.MjSpec) -> None:
     """A free cube with a coloured mark on each face (marks are visual only and massless)."""
     body = spec.worldbody.add_body(name=CUBE, pos=list(DROP_IN_POSITION))
@@ -154,10 +129,7 @@ def cube_scene_spec() -> mujoco.MjSpec:
     """
     spec = hand_scene_spec()
     _add_cube(spec)
-    camera = spec.worldbody.cameras[0]
-    camera.name = CAMERA
-    camera.pos = list(_CAMERA_POS)
-    camera.quat = look_at_quaternion(_CAMERA_POS, _CAMERA_TARGET).tolist()
+    aim_first_camera(spec, CAMERA, _CAMERA_POS, _CAMERA_TARGET)
     return spec
 
 
