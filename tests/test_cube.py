@@ -10,7 +10,7 @@ import torch
 from pddm_torchrl.envs import make_env
 from pddm_torchrl.rewards import CUBE_LAYOUT, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks import cube
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, look_at_quaternion
+from pddm_torchrl.tasks.adroit import HAND_JOINTS
 
 REST_HEIGHT = 0.24  # the cube centre's height (m) at rest in the palm, as documented
 
@@ -211,8 +211,3 @@ def test_camera_0_shows_the_cube(env):
     on_cube = np.isin(segmentation[..., 0], cube_geoms)
     assert env.physics.model.id2name(0, "camera") == cube.CAMERA
     assert on_cube.mean() > 0.05
-
-
-def test_look_at_rejects_a_vertical_view():
-    with pytest.raises(ValueError, match="straight up or down"):
-        look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))

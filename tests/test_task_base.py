@@ -7,7 +7,12 @@ import torch
 
 from pddm_torchrl.observation import ObservationLayout
 from pddm_torchrl.rewards import TaskReward
-from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
+from pddm_torchrl.tasks.base import (
+    PDDMTask,
+    look_at_quaternion,
+    make_control_environment,
+    physics_from_spec,
+)
 
 
 class HeightReward(TaskReward):
@@ -104,3 +109,12 @@ def test_layout_slices_and_errors():
 def test_control_timestep_must_be_a_multiple_of_the_physics_timestep():
     with pytest.raises(ValueError, match="multiple"):
         make_control_environment(toy_physics(), FallingBallTask(HeightReward()), 0.0105)
+
+
+def test_look_at_aims_the_camera_and_rejects_a_vertical_view():
+    rotation = np.empty(9)
+    mujoco.mju_quat2Mat(rotation, look_at_quaternion((1.0, 2.0, 3.0), (1.0, 5.0, 3.0)))
+    view_direction = -rotation.reshape(3, 3)[:, 2]  # a camera looks along its -z axis
+    np.testing.assert_allclose(view_direction, [0.0, 1.0, 0.0], atol=1e-12)
+    with pytest.raises(ValueError, match="straight up or down"):
+        look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))

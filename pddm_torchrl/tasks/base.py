@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 
+import mujoco
 import numpy as np
 import torch
 from dm_control import mujoco as dm_mujoco
@@ -30,6 +31,31 @@ from pddm_torchrl.rewards import TaskReward
 def physics_from_spec(spec) -> dm_mujoco.Physics:
     """Compile a ``mujoco.MjSpec`` into a dm_control ``Physics``."""
     return dm_mujoco.Physics.from_model(MjModel(spec.compile()))
+
+
+def look_at_quaternion(position, target) -> np.ndarray:
+    """The quaternion ``(w, x, y, z)`` of a level camera at ``position`` looking at ``target``.
+
+    A MuJoCo camera looks along its ``-z`` axis with ``+y`` up; "level" keeps its ``x`` axis
+    horizontal, so the view direction must not be vertical. ``position`` and ``target`` are
+    world points of shape ``[3]``.
+
+    Examples:
+        >>> look_at_quaternion((0.0, -1.0, 0.0), (0.0, 0.0, 0.0)).round(3)  # along world +y
+        array([0.707, 0.707, 0.   , 0.   ])
+    """
+    backward = np.subtract(position, target, dtype=np.float64)
+    backward /= np.linalg.norm(backward)
+    right = np.cross([0.0, 0.0, 1.0], backward)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError(
+            f"A level camera cannot look straight up or down (from {position} to {target})."
+        )
+    right /= np.linalg.norm(right)
+    up = np.cross(backward, right)
+    quaternion = np.empty(4)
+    mujoco.mju_mat2Quat(quaternion, np.stack([right, up, backward], axis=1).reshape(-1))
+    return quaternion
 
 
 class PDDMTask(base.Task):

@@ -19,7 +19,8 @@ import math
 from collections.abc import Sequence
 
 import mujoco
-import numpy as np
+
+from pddm_torchrl.tasks.base import look_at_quaternion
 
 #: Physics timestep (s) of the D'Claw model.
 TIMESTEP = 0.0025
@@ -97,19 +98,6 @@ def z_rotation(angle: float) -> list[float]:
     return [math.cos(angle / 2.0), 0.0, 0.0, math.sin(angle / 2.0)]
 
 
-def look_at(eye: Sequence[float], target: Sequence[float]) -> list[float]:
-    """The quaternion of a camera at ``eye`` looking at ``target``, its image up along ``+z``."""
-    forward = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    # a MuJoCo camera looks along its -z axis, with x to the right and y up in the image
-    rotation = np.stack([right, up, -forward], axis=1)
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, rotation.reshape(-1))
-    return quat.tolist()
-
-
 def _set_collision(geoms: Sequence[mujoco.MjsGeom], bits: tuple[int, int]) -> None:
     for geom in geoms:
         geom.contype, geom.conaffinity = bits
@@ -160,7 +148,10 @@ def _add_station(spec: mujoco.MjSpec) -> None:
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
     world.add_light(pos=[0.3, -0.3, 0.8], dir=[-0.3, 0.3, -0.8], diffuse=[0.5, 0.5, 0.5])
     world.add_camera(
-        name=CAMERA, pos=CAMERA_EYE, quat=look_at(CAMERA_EYE, CAMERA_TARGET), fovy=45.0
+        name=CAMERA,
+        pos=CAMERA_EYE,
+        quat=look_at_quaternion(CAMERA_EYE, CAMERA_TARGET).tolist(),
+        fovy=45.0,
     )
 
 
