@@ -1,0 +1,382 @@
+"""Shared base of the sampling-based MPC planners (paper, "Online Planning for Closed-Loop
+Control").
+
+A planner is a :class:`~tensordict.nn.TensorDictModuleBase` that, at every control step,
+scores candidate action sequences with a world model and a reward module, and writes the first
+action of the optimized sequence. The optimized sequence is also written to the tensordict
+(under ``("next", plan_key)``) so that the next step warm-starts from it: the state lives in
+the data, which makes the planners work for any batch of environments, ``ParallelEnv`` and
+every collector backend.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torchrl.envs import TensorDictPrimer
+
+
+def _next(key: NestedKey) -> NestedKey:
+    return unravel_key(("next", key))
+
+
+def check_positive_int(name: str, value) -> int:
+    """Return ``value`` if it is a positive integer, else raise an error naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+    return value
+
+
+def check_in_interval(name: str, value, low: float, high: float, *, open_low: bool = False):
+    """Return ``value`` as a float if it lies in ``[low, high]`` (``(low, high]`` if open_low)."""
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (is_number and (value > low if open_low else value >= low) and value <= high):
+        bracket = "(" if open_low else "["
+        raise ValueError(f"{name} must be a number in {bracket}{low}, {high}], got {value!r}.")
+    return float(value)
+
+
+def _box_bounds(
+    action_spec: TensorSpec, action_key: NestedKey
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The per-dimension bounds ``(low, high)``, each of shape ``[A]``, of a bounded action spec.
+
+    Batched specs (shape ``[*B, A]``, as ``ParallelEnv`` has) are accepted when every
+    environment has the same bounds.
+    """
+    if isinstance(action_spec, Composite):
+        action_spec = action_spec[action_key]
+    if not isinstance(action_spec, Bounded):
+        raise TypeError(
+            f"action_spec must be a Bounded spec (or a Composite holding one under {action_key!r}),"
+            f" got {type(action_spec).__name__}: the planners sample inside the action box."
+        )
+    action_dim = action_spec.shape[-1]
+    low = action_spec.space.low.expand(action_spec.shape).reshape(-1, action_dim)
+    high = action_spec.space.high.expand(action_spec.shape).reshape(-1, action_dim)
+    if not (bool((low == low[0]).all()) and bool((high == high[0]).all())):
+        raise ValueError("action_spec must have the same bounds for every environment.")
+    if not bool(torch.isfinite(low[0]).all() and torch.isfinite(high[0]).all()):
+        raise ValueError("action_spec must have finite bounds.")
+    return low[0].clone(), high[0].clone()
+
+
+class PlannerBase(TensorDictModuleBase):
+    """Base of the planners: sequence scoring, warm start, keys and the tensordict interface.
+
+    At each call the planner reads the observation ``[*B, D]``, the previous plan
+    ``[*B, H, A]`` (private key ``plan_key``, created by :meth:`make_tensordict_primer`) and
+    ``is_init`` ``[*B, 1]``. The previous plan is shifted by one step (its last row repeated)
+    and reset to the centre of the action box wherever ``is_init`` is true; the subclass
+    optimizes it (:meth:`_optimize`); the planner writes the plan's first action under
+    ``action_key`` and the plan under ``("next", plan_key)``. Without ``is_init`` no
+    environment is reset (add :class:`~torchrl.envs.InitTracker` to the env); without a
+    previous plan every environment starts from the centre of the box.
+
+    Sequences are scored by :meth:`returns`: the sum over the horizon of the predicted rewards
+    (no discount), averaged over the ensemble members when the world model has a member
+    dimension. Once a member predicts a terminal transition (e.g. a drop) for a sequence, that
+    step and every later step of the sequence score ``terminal_reward`` instead of the
+    predicted reward, as in the paper's code (a fixed cost of 500 a step). Sequences whose
+    return is not finite (the model produced NaN or inf) get the worst score, so the output is
+    always finite and inside the action spec.
+
+    Randomness: the noise of a call is drawn once, from ``generator`` (or the global RNG), and
+    shared by all environments of the batch. An environment's plan thus does not depend on the
+    batch it is planned in: a batch gives the same actions as its environments planned one by
+    one from the same generator state. Copies of a planner (collector workers) carry a copy of
+    the generator's state and so draw the same noise as each other; with the global RNG
+    (``generator=None``) each process draws from its own RNG.
+
+    Args:
+        world_model (TensorDictModuleBase): reads ``observation_key`` ``[*B, D]`` and
+            ``action_key`` ``[*B, A]``, writes ``("next", observation_key)``: ``[*B, D]``, or
+            ``[E, *B, D]`` for an ensemble of ``E`` members. An ensemble follows the rank rule:
+            given an observation ``[E, *B, D]`` (one more dim than the action), member ``e``
+            advances from its own state.
+        reward (TensorDictModuleBase): reads ``action_key`` and ``("next", observation_key)``,
+            writes ``("next", reward_key)`` ``[*B, 1]`` and, optionally,
+            ``("next", terminated_key)`` ``[*B, 1]``.
+        action_spec (Bounded): the action box, shape ``[A]`` or ``[*B, A]``, or a
+            :class:`~torchrl.data.Composite` holding it under ``action_key``.
+
+    Keyword Args:
+        horizon (int): the planning horizon ``H``.
+        num_samples (int): the number ``N`` of candidate sequences a call scores.
+        terminal_reward (float): reward of each step from a predicted termination on.
+            Defaults to ``-500.0``.
+        model_dtype (torch.dtype, optional): ``torch.bfloat16`` runs the world model under
+            :func:`torch.autocast` (weights kept in float32, states accumulated in the
+            observation's dtype). Defaults to ``None`` (the model's own dtype).
+        compile (bool or dict): compile the planning step with :func:`torch.compile` (a dict
+            is passed to it as keyword arguments). Defaults to ``False``.
+        generator (torch.Generator, optional): the random generator of the noise, on the
+            device of the action spec. Defaults to the global RNG.
+        observation_key (NestedKey): defaults to ``"observation"``.
+        action_key (NestedKey): defaults to ``"action"``.
+        reward_key (NestedKey): read under ``"next"``. Defaults to ``"reward"``.
+        terminated_key (NestedKey): read under ``"next"``. Defaults to ``"terminated"``.
+        is_init_key (NestedKey): defaults to ``"is_init"``.
+        plan_key (NestedKey): the private warm-start entry, its last part starting with
+            ``"_"`` (collectors drop such entries from their output). Defaults to ``"_plan"``.
+    """
+
+    def __init__(
+        self,
+        world_model: TensorDictModuleBase,
+        reward: TensorDictModuleBase,
+        action_spec: TensorSpec,
+        *,
+        horizon: int,
+        num_samples: int,
+        terminal_reward: float = -500.0,
+        model_dtype: torch.dtype | None = None,
+        compile: bool | dict = False,
+        generator: torch.Generator | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = "reward",
+        terminated_key: NestedKey = "terminated",
+        is_init_key: NestedKey = "is_init",
+        plan_key: NestedKey = "_plan",
+    ):
+        super().__init__()
+        self.horizon = check_positive_int("horizon", horizon)
+        self.num_samples = check_positive_int("num_samples", num_samples)
+        if not math.isfinite(terminal_reward):
+            raise ValueError(f"terminal_reward must be finite, got {terminal_reward!r}.")
+        self.terminal_reward = float(terminal_reward)
+        if model_dtype not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(
+                f"model_dtype must be None, torch.bfloat16 or torch.float16, got {model_dtype!r}."
+            )
+        self.model_dtype = model_dtype
+        self.compile_options = {} if compile is True else compile
+        self.generator = generator
+        self.world_model = world_model
+        self.reward = reward
+        plan_leaf = unravel_key(plan_key)
+        plan_leaf = plan_leaf[-1] if isinstance(plan_leaf, tuple) else plan_leaf
+        if not plan_leaf.startswith("_"):
+            raise ValueError(
+                f"plan_key must be private (last part starting with '_'), got {plan_key!r}."
+            )
+        self.observation_key = unravel_key(observation_key)
+        self.action_key = unravel_key(action_key)
+        self.next_observation_key = _next(observation_key)
+        self.next_reward_key = _next(reward_key)
+        self.next_terminated_key = _next(terminated_key)
+        self.is_init_key = unravel_key(is_init_key)
+        self.plan_key = unravel_key(plan_key)
+        self.in_keys = [self.observation_key, self.is_init_key, self.plan_key]
+        self.out_keys = [self.action_key, _next(plan_key)]
+        low, high = _box_bounds(action_spec, self.action_key)
+        self.action_dim = low.numel()
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
+        self._compiled_step = None
+
+    # ---- the action box ----
+
+    @property
+    def action_center(self) -> torch.Tensor:
+        """Centre of the action box, shape ``[A]``: the plan of a freshly reset env."""
+        return (self.action_low + self.action_high) / 2
+
+    @property
+    def action_half_range(self) -> torch.Tensor:
+        """Half-width of the action box, shape ``[A]``: the unit of the noise scales."""
+        return (self.action_high - self.action_low) / 2
+
+    def clip_to_box(self, actions: torch.Tensor) -> torch.Tensor:
+        """``actions`` (shape ``[..., A]``) clipped into the action box."""
+        return torch.maximum(torch.minimum(actions, self.action_high), self.action_low)
+
+    # ---- scoring ----
+
+    def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """One world-model step through its TensorDict interface.
+
+        Args:
+            observation (Tensor): shape ``[*B, D]`` or ``[E, *B, D]``.
+            action (Tensor): shape ``[*B, A]``.
+
+        Returns:
+            Tensor: the next observation, ``[*B, D]`` or ``[E, *B, D]``, in the dtype of
+            ``observation``.
+        """
+        data = TensorDict(batch_size=[])
+        data.set(self.observation_key, observation)
+        data.set(self.action_key, action)
+        with torch.autocast(
+            observation.device.type,
+            dtype=self.model_dtype or torch.bfloat16,
+            enabled=self.model_dtype is not None,
+        ):
+            data = self.world_model(data)
+        return data.get(self.next_observation_key).to(observation.dtype)
+
+    def step_reward(
+        self, action: torch.Tensor, next_observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reward and termination of a batch of predicted transitions.
+
+        Args:
+            action (Tensor): shape ``[*B, A]``.
+            next_observation (Tensor): shape ``[*S, D]``, ``*S`` being ``*B`` or ``[E, *B]``.
+
+        Returns:
+            reward (Tensor, shape ``[*S]``) and terminated (bool Tensor, shape ``[*S]``; all
+            false when the reward module writes no termination).
+        """
+        batch_shape = next_observation.shape[:-1]
+        data = TensorDict(batch_size=[])
+        data.set(self.action_key, action.expand(*batch_shape, action.shape[-1]))
+        data.set(self.next_observation_key, next_observation)
+        data = self.reward(data)
+        reward = data.get(self.next_reward_key)
+        expected = (*batch_shape, 1)
+        if reward.shape != expected:
+            raise ValueError(
+                f"The reward module must write {self.next_reward_key!r} of shape {expected} "
+                f"(the next observation's batch shape plus a trailing 1), "
+                f"got {tuple(reward.shape)}."
+            )
+        terminated = data.get(self.next_terminated_key, None)
+        if terminated is None:
+            return reward.squeeze(-1), torch.zeros(
+                batch_shape, dtype=torch.bool, device=reward.device
+            )
+        return reward.squeeze(-1), terminated.reshape(batch_shape).to(torch.bool)
+
+    def returns(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted return ``R_k`` of each candidate sequence (paper, "Combining with Ensembles").
+
+        ``R_k`` is the undiscounted sum over the horizon of the predicted rewards, averaged
+        over the ensemble members; from a predicted termination on, each step scores
+        ``terminal_reward``. Non-finite returns are replaced by ``-inf`` (the worst score).
+
+        Args:
+            observation (Tensor): the current observations, shape ``[*B, D]``.
+            actions (Tensor): the candidates, shape ``[*B, N, H, A]``.
+
+        Returns:
+            Tensor: shape ``[*B, N]``.
+        """
+        state = observation.unsqueeze(-2).expand(*actions.shape[:-2], observation.shape[-1])
+        total = torch.zeros((), dtype=observation.dtype, device=observation.device)
+        terminated = torch.zeros((), dtype=torch.bool, device=observation.device)
+        for t in range(actions.shape[-2]):
+            action = actions[..., t, :]
+            state = self.predict(state, action)
+            reward, step_terminated = self.step_reward(action, state)
+            terminated = terminated | step_terminated
+            total = total + torch.where(terminated, self.terminal_reward, reward)
+        if total.ndim > actions.ndim - 2:
+            total = total.mean(0)
+        return torch.where(torch.isfinite(total), total, -math.inf)
+
+    # ---- the control step ----
+
+    def warm_start(self, previous_plan: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
+        """The previous plan shifted by one step (last row repeated), reset where ``is_init``.
+
+        Args:
+            previous_plan (Tensor): shape ``[*B, H, A]``.
+            is_init (Tensor): bool, shape ``[*B, 1]`` (or ``[*B]``).
+
+        Returns:
+            Tensor: shape ``[*B, H, A]``.
+        """
+        shifted = torch.cat([previous_plan[..., 1:, :], previous_plan[..., -1:, :]], dim=-2)
+        reset = is_init.reshape(*previous_plan.shape[:-2], 1, 1)
+        return torch.where(reset, self.action_center, shifted)
+
+    def sample_noise(self) -> torch.Tensor:
+        """The random draws of one call, shared by the batch (shape set by the subclass)."""
+        raise NotImplementedError
+
+    def _optimize(
+        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+    ) -> torch.Tensor:
+        """The optimized plan ``[*B, H, A]`` from the warm start ``plan`` ``[*B, H, A]``."""
+        raise NotImplementedError
+
+    def plan_step(
+        self,
+        observation: torch.Tensor,
+        previous_plan: torch.Tensor,
+        is_init: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One control step on tensors: warm start, optimize, take the first action.
+
+        Args:
+            observation (Tensor): shape ``[*B, D]``.
+            previous_plan (Tensor): shape ``[*B, H, A]``.
+            is_init (Tensor): bool, shape ``[*B, 1]``.
+            noise (Tensor): the draws of :meth:`sample_noise`.
+
+        Returns:
+            action (Tensor, shape ``[*B, A]``) and plan (Tensor, shape ``[*B, H, A]``).
+        """
+        plan = self._optimize(observation, self.warm_start(previous_plan, is_init), noise)
+        plan = self.clip_to_box(plan)
+        return plan[..., 0, :], plan
+
+    def _plan_step_fn(self):
+        if self.compile_options is False:
+            return self.plan_step
+        if self._compiled_step is None:
+            self._compiled_step = torch.compile(self.plan_step, **self.compile_options)
+        return self._compiled_step
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.observation_key)
+        batch_shape = observation.shape[:-1]
+        previous_plan = tensordict.get(self.plan_key, None)
+        if previous_plan is None:
+            previous_plan = self.action_center.expand(*batch_shape, self.horizon, self.action_dim)
+        is_init = tensordict.get(self.is_init_key, None)
+        if is_init is None:
+            is_init = torch.zeros((*batch_shape, 1), dtype=torch.bool, device=observation.device)
+        noise = self.sample_noise()
+        action, plan = self._plan_step_fn()(observation, previous_plan, is_init, noise)
+        tensordict.set(self.action_key, action)
+        tensordict.set(_next(self.plan_key), plan)
+        return tensordict
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """A :class:`~torchrl.envs.TensorDictPrimer` declaring the warm-start entry.
+
+        Append it to the environment (``env.append_transform(planner.make_tensordict_primer())``)
+        so that the plan ``[*B, H, A]`` is carried from step to step by the env and collectors.
+        """
+        return TensorDictPrimer(
+            {self.plan_key: Unbounded(shape=(self.horizon, self.action_dim))},
+            expand_specs=True,
+        )
+
+    def __getstate__(self):
+        # The compiled step is rebuilt on first use; the generator travels as its state bytes
+        # (torch.multiprocessing cannot share a torch.Generator with worker processes).
+        state = dict(super().__getstate__())
+        state["_compiled_step"] = None
+        if self.generator is not None:
+            generator_state = self.generator.get_state().numpy().tobytes()
+            state["generator"] = (str(self.generator.device), generator_state)
+        return state
+
+    def __setstate__(self, state):
+        if isinstance(state.get("generator"), tuple):
+            device, generator_state = state["generator"]
+            generator = torch.Generator(device)
+            generator.set_state(torch.frombuffer(bytearray(generator_state), dtype=torch.uint8))
+            state["generator"] = generator
+        super().__setstate__(state)

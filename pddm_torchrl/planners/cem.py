@@ -1,0 +1,122 @@
+"""Cross-entropy method planner (paper eq. 1)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import TensorSpec
+
+from pddm_torchrl.planners.base import PlannerBase, check_in_interval, check_positive_int
+
+
+class CEMPlanner(PlannerBase):
+    """The cross-entropy method of the paper (eq. 1), warm-started from the previous mean.
+
+    Each call starts from the previous mean shifted by one step (see
+    :class:`~pddm_torchrl.planners.base.PlannerBase`) and the initial variance
+    ``noise_std^2``, then runs ``iterations`` rounds: sample ``N`` Gaussian sequences, clip
+    them to the action box, score them, keep the ``num_elites`` best and refit
+    ``mu <- alpha mean(elites) + (1 - alpha) mu`` and
+    ``Sigma <- alpha var(elites) + (1 - alpha) Sigma`` per step and action dimension. The
+    executed action is the first step of the final mean. The paper's code used
+    ``alpha = 1`` (no smoothing), 3 iterations and 20 elites, and stopped early once the
+    variance fell below 0.001; here every call runs all iterations (no host synchronization).
+
+    ``noise_std`` is in units of the half-width of the action box.
+
+    Args:
+        world_model (TensorDictModuleBase): the dynamics, see
+            :class:`~pddm_torchrl.planners.base.PlannerBase`.
+        reward (TensorDictModuleBase): the reward module.
+        action_spec (Bounded): the action box.
+
+    Keyword Args:
+        horizon (int): ``H``. Defaults to ``7``.
+        num_samples (int): ``N`` per iteration. Defaults to ``700``.
+        num_elites (int): ``J``, at most ``num_samples``. Defaults to ``20``.
+        iterations (int): ``M``. Defaults to ``3``.
+        alpha (float): the smoothing factor of eq. 1, in ``(0, 1]``. Defaults to ``1.0``.
+        noise_std (float): the initial standard deviation. Defaults to ``0.5``.
+        **kwargs: the other options of :class:`~pddm_torchrl.planners.base.PlannerBase`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import Bounded
+        >>> model = TensorDictModule(
+        ...     lambda s, a: s + 0.1 * a, ["observation", "action"], [("next", "observation")]
+        ... )
+        >>> reward = TensorDictModule(
+        ...     lambda s: -s.norm(dim=-1, keepdim=True), [("next", "observation")],
+        ...     [("next", "reward")],
+        ... )
+        >>> planner = CEMPlanner(
+        ...     model, reward, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=64,
+        ...     num_elites=8, generator=torch.Generator().manual_seed(0),
+        ... )
+        >>> data = planner(TensorDict(observation=torch.ones(3, 2), batch_size=[3]))
+        >>> bool((data["action"] < 0).all())  # towards the origin
+        True
+    """
+
+    def __init__(
+        self,
+        world_model: TensorDictModuleBase,
+        reward: TensorDictModuleBase,
+        action_spec: TensorSpec,
+        *,
+        horizon: int = 7,
+        num_samples: int = 700,
+        num_elites: int = 20,
+        iterations: int = 3,
+        alpha: float = 1.0,
+        noise_std: float = 0.5,
+        **kwargs,
+    ):
+        super().__init__(
+            world_model, reward, action_spec, horizon=horizon, num_samples=num_samples, **kwargs
+        )
+        self.num_elites = check_positive_int("num_elites", num_elites)
+        if num_elites > self.num_samples:
+            raise ValueError(
+                f"num_elites must be at most num_samples ({self.num_samples}), got {num_elites}."
+            )
+        self.iterations = check_positive_int("iterations", iterations)
+        self.alpha = check_in_interval("alpha", alpha, 0.0, 1.0, open_low=True)
+        self.noise_std = check_in_interval("noise_std", noise_std, 0.0, math.inf, open_low=True)
+
+    def sample_noise(self) -> torch.Tensor:
+        """Standard-normal draws of one call, shape ``[M, N, H, A]``."""
+        return torch.randn(
+            (self.iterations, self.num_samples, self.horizon, self.action_dim),
+            generator=self.generator,
+            device=self.action_low.device,
+        )
+
+    def elites(self, observation: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+        """The ``J`` best of the candidates ``[*B, N, H, A]``, shape ``[*B, J, H, A]``."""
+        best = self.returns(observation, candidates).topk(self.num_elites, dim=-1).indices
+        return torch.take_along_dim(candidates, best[..., None, None], dim=-3)
+
+    def refit(
+        self, mean: torch.Tensor, var: torch.Tensor, elites: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Paper eq. 1: the alpha-smoothed mean and variance ``[*B, H, A]`` of the elites."""
+        elite_var, elite_mean = torch.var_mean(elites, dim=-3, correction=0)
+        return (
+            self.alpha * elite_mean + (1 - self.alpha) * mean,
+            self.alpha * elite_var + (1 - self.alpha) * var,
+        )
+
+    def _optimize(
+        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+    ) -> torch.Tensor:
+        mean = plan
+        var = (self.noise_std * self.action_half_range).square().expand_as(plan)
+        for draws in noise.unbind(0):
+            candidates = self.clip_to_box(mean.unsqueeze(-3) + var.sqrt().unsqueeze(-3) * draws)
+            mean, var = self.refit(mean, var, self.elites(observation, candidates))
+        return mean

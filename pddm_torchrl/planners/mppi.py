@@ -1,0 +1,148 @@
+"""PDDM's planner: MPPI with filtered (temporally smooth) noise, paper eq. 2-4."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import TensorSpec
+
+from pddm_torchrl.planners.base import PlannerBase, check_in_interval
+
+
+def filter_matrix(horizon: int, beta: float) -> torch.Tensor:
+    """The linear filter of paper eq. 3-4 as a lower-triangular matrix ``[H, H]``.
+
+    ``n_t = beta * u_t + (1 - beta) * n_{t-1}`` with ``n_{-1} = 0`` unrolls to
+    ``n_t = sum_{k <= t} beta * (1 - beta)^(t - k) * u_k``, i.e. ``n = L @ u`` with
+    ``L[t, k] = beta * (1 - beta)^(t - k)`` for ``k <= t``.
+
+    Examples:
+        >>> filter_matrix(3, 0.5)
+        tensor([[0.5000, 0.0000, 0.0000],
+                [0.2500, 0.5000, 0.0000],
+                [0.1250, 0.2500, 0.5000]])
+    """
+    steps = torch.arange(horizon)
+    lag = steps.unsqueeze(1) - steps.unsqueeze(0)
+    return torch.where(lag >= 0, beta * (1 - beta) ** lag.clamp(min=0).double(), 0.0).float()
+
+
+class FilteredMPPIPlanner(PlannerBase):
+    """Filtered MPPI, the optimizer of PDDM (paper eq. 2-4), one update per control step.
+
+    Each call shifts the previous mean by one step (the warm start, see
+    :class:`~pddm_torchrl.planners.base.PlannerBase`), samples ``N`` sequences
+    ``a_t = mu_t + n_t`` whose noise is filtered in time (eq. 3-4:
+    ``n_t = beta u_t + (1 - beta) n_{t-1}``, ``u_t ~ N(0, noise_std^2)``), clips them to the
+    action box, scores them (:meth:`~pddm_torchrl.planners.base.PlannerBase.returns`) and
+    replaces the mean by their reward-weighted average (eq. 2) with weights
+    ``exp(gamma * (R_k - max_j R_j))``. The executed action is the first step of the new mean.
+
+    ``noise_std`` is in units of the half-width of the action box (the paper's normalized
+    actions in ``[-1, 1]``). The paper's code drew 10% of the samples at 0.3 times the noise
+    scale; ``narrow_fraction`` and ``narrow_scale`` reproduce that, the default (``0``) follows
+    the paper's equations.
+
+    Args:
+        world_model (TensorDictModuleBase): the dynamics, see
+            :class:`~pddm_torchrl.planners.base.PlannerBase`.
+        reward (TensorDictModuleBase): the reward module.
+        action_spec (Bounded): the action box.
+
+    Keyword Args:
+        horizon (int): ``H``. Defaults to ``7`` (Table 1).
+        num_samples (int): ``N``. Defaults to ``700`` (Table 1, hand tasks).
+        gamma (float): the reward-weighting factor, ``> 0``. Defaults to ``20.0`` (baoding).
+        beta (float): the filtering coefficient in ``(0, 1]`` (``1``: white noise).
+            Defaults to ``0.7`` (Table 1, baoding).
+        noise_std (float): the standard deviation of ``u_t``. Defaults to ``0.9``.
+        narrow_fraction (float): fraction of the samples drawn with the narrow scale, in
+            ``[0, 1]``. Defaults to ``0.0``.
+        narrow_scale (float): the narrow samples' noise, as a multiple of ``noise_std``.
+            Defaults to ``0.3``.
+        **kwargs: the other options of :class:`~pddm_torchrl.planners.base.PlannerBase`
+            (``terminal_reward``, ``model_dtype``, ``compile``, ``generator``, key names).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import Bounded
+        >>> model = TensorDictModule(
+        ...     lambda s, a: s + 0.1 * a, ["observation", "action"], [("next", "observation")]
+        ... )
+        >>> reward = TensorDictModule(
+        ...     lambda s: -s.norm(dim=-1, keepdim=True), [("next", "observation")],
+        ...     [("next", "reward")],
+        ... )
+        >>> planner = FilteredMPPIPlanner(
+        ...     model, reward, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=256,
+        ...     gamma=10.0, generator=torch.Generator().manual_seed(0),
+        ... )
+        >>> data = TensorDict(observation=torch.ones(3, 2), batch_size=[3])
+        >>> data = planner(data)
+        >>> data["action"].shape, data["next", "_plan"].shape
+        (torch.Size([3, 2]), torch.Size([3, 5, 2]))
+        >>> bool((data["action"] < 0).all())  # towards the origin
+        True
+    """
+
+    def __init__(
+        self,
+        world_model: TensorDictModuleBase,
+        reward: TensorDictModuleBase,
+        action_spec: TensorSpec,
+        *,
+        horizon: int = 7,
+        num_samples: int = 700,
+        gamma: float = 20.0,
+        beta: float = 0.7,
+        noise_std: float = 0.9,
+        narrow_fraction: float = 0.0,
+        narrow_scale: float = 0.3,
+        **kwargs,
+    ):
+        super().__init__(
+            world_model, reward, action_spec, horizon=horizon, num_samples=num_samples, **kwargs
+        )
+        self.gamma = check_in_interval("gamma", gamma, 0.0, math.inf, open_low=True)
+        self.beta = check_in_interval("beta", beta, 0.0, 1.0, open_low=True)
+        self.noise_std = check_in_interval("noise_std", noise_std, 0.0, math.inf, open_low=True)
+        narrow_fraction = check_in_interval("narrow_fraction", narrow_fraction, 0.0, 1.0)
+        narrow_scale = check_in_interval("narrow_scale", narrow_scale, 0.0, math.inf)
+        sample_std = torch.full((self.num_samples, 1, 1), self.noise_std)
+        num_narrow = int(narrow_fraction * self.num_samples)
+        sample_std[self.num_samples - num_narrow :] *= narrow_scale
+        self.register_buffer("sample_std", sample_std)
+        self.register_buffer("noise_filter", filter_matrix(self.horizon, self.beta))
+
+    def sample_noise(self) -> torch.Tensor:
+        """Standard-normal draws ``u`` of one call, shape ``[N, H, A]``."""
+        return torch.randn(
+            (self.num_samples, self.horizon, self.action_dim),
+            generator=self.generator,
+            device=self.action_low.device,
+        )
+
+    def filtered_noise(self, noise: torch.Tensor) -> torch.Tensor:
+        """Paper eq. 3-4: the filtered noise ``n`` ``[N, H, A]`` from draws ``u`` ``[N, H, A]``."""
+        scaled = noise * self.sample_std * self.action_half_range
+        return torch.einsum("tk,nka->nta", self.noise_filter, scaled)
+
+    def weights(self, returns: torch.Tensor) -> torch.Tensor:
+        """Paper eq. 2: the normalized weights ``exp(gamma (R_k - max R)) / sum``, ``[*B, N]``.
+
+        A row without any finite return (every candidate failed) gets uniform weights.
+        """
+        weights = torch.softmax(self.gamma * returns, dim=-1)
+        feasible = torch.isfinite(returns).any(dim=-1, keepdim=True)
+        return torch.where(feasible, weights, 1.0 / returns.shape[-1])
+
+    def _optimize(
+        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+    ) -> torch.Tensor:
+        candidates = self.clip_to_box(plan.unsqueeze(-3) + self.filtered_noise(noise))
+        weights = self.weights(self.returns(observation, candidates))
+        return torch.einsum("...n,...nha->...ha", weights, candidates)
