@@ -1,0 +1,216 @@
+"""Ensemble dynamics benchmark (issue 3): fit time per epoch and forward throughput.
+
+At the baoding sizes (observation 40, action 24, hidden 2 x 500) it measures, in one run:
+
+- one training epoch over 100k transitions (batch 500 per member, Adam) for E = 1, 3, 5
+  members with :func:`pddm_torchrl.models.train_epoch`, as a ratio to E = 1 and to a plain
+  PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer);
+- the forward throughput of :meth:`EnsembleDynamics.predict` at the planner's shape (each
+  member rolls 700 candidates from its own state), as a share of the fp32 GEMM peak (a 2048^3
+  matmul) timed in the same rounds, against the plain loop, and under bfloat16 autocast against
+  the bf16 GEMM peak.
+
+Training FLOPs are counted as 3x the forward FLOPs (forward, input and weight gradients).
+
+Every timing is the fastest of ``--repeats`` runs, interleaved across the variants, because the
+machine is shared: the fastest run is the least disturbed one. Run with
+``python benchmarks/model_fit.py`` (a few minutes on 2 cores) or ``--quick`` for a smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from pddm_torchrl.models import EnsembleDynamics, train_epoch
+
+OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
+
+
+def flops_per_row(observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> int:
+    """Multiply-adds x 2 of one member's forward pass on one row."""
+    widths = [observation_dim + action_dim, *hidden, observation_dim]
+    return 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+
+
+def fastest(functions: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """The fastest wall time in seconds of each function, the functions run interleaved.
+
+    The first round also serves as the warm-up: with ``repeats >= 2`` the minimum skips it.
+    """
+    best = dict.fromkeys(functions, float("inf"))
+    for _ in range(repeats):
+        for name, function in functions.items():
+            start = time.perf_counter()
+            function()
+            best[name] = min(best[name], time.perf_counter() - start)
+    return best
+
+
+def synthetic_rows(num_rows: int) -> list[torch.Tensor]:
+    observation = torch.randn(num_rows, OBSERVATION_DIM)
+    action = torch.rand(num_rows, ACTION_DIM) * 2 - 1
+    next_observation = observation + 0.1 * torch.tanh(observation + action.sum(-1, keepdim=True))
+    return [observation, action, next_observation]
+
+
+def fitted_model(ensemble_size: int, rows: list[torch.Tensor]) -> EnsembleDynamics:
+    model = EnsembleDynamics(OBSERVATION_DIM, ACTION_DIM, ensemble_size, HIDDEN)
+    model.update_normalizers_(*rows)
+    return model
+
+
+def plain_members(ensemble_size: int) -> nn.ModuleList:
+    """The plain baseline: one ``nn.Sequential`` a member."""
+    widths = [OBSERVATION_DIM + ACTION_DIM, *HIDDEN, OBSERVATION_DIM]
+    members = nn.ModuleList()
+    for _ in range(ensemble_size):
+        layers = []
+        for width_in, width_out in zip(widths[:-1], widths[1:], strict=True):
+            layers += [nn.Linear(width_in, width_out), nn.ReLU()]
+        members.append(nn.Sequential(*layers[:-1]))
+    return members
+
+
+def plain_inputs(model: EnsembleDynamics, observation, action) -> torch.Tensor:
+    observation = model.observation_normalizer.normalize(observation)
+    return torch.cat([observation, model.action_normalizer.normalize(action)], -1)
+
+
+def ensemble_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int):
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    return lambda: train_epoch(model, optimizer, rows, batch_size)
+
+
+def looped_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int):
+    """The plain baseline's epoch: the same minibatch scheme, a Python loop over members."""
+    members = plain_members(model.ensemble_size)
+    optimizer = torch.optim.Adam(members.parameters(), lr=1e-3)
+    observation, action, next_observation = rows
+
+    def epoch():
+        orders = torch.rand(model.ensemble_size, observation.shape[0]).argsort(dim=1)
+        for indices in orders.split(batch_size, dim=1):
+            optimizer.zero_grad(set_to_none=True)
+            total = 0.0
+            for member, member_indices in zip(members, indices, strict=True):
+                obs, act = observation[member_indices], action[member_indices]
+                target = model.delta_normalizer.normalize(next_observation[member_indices] - obs)
+                prediction = member(plain_inputs(model, obs, act))
+                total = total + (prediction - target).pow(2).mean()
+            total.backward()
+            optimizer.step()
+
+    return epoch
+
+
+def forward_variants(model: EnsembleDynamics, candidates: int) -> dict[str, Callable]:
+    """The planner's call (each member rolls ``candidates`` from its own state), vectorized,
+    looped over plain members, and vectorized under bf16 autocast."""
+    members = plain_members(model.ensemble_size)
+    observation = torch.randn(model.ensemble_size, candidates, OBSERVATION_DIM)
+    action = torch.rand(candidates, ACTION_DIM) * 2 - 1
+
+    def looped():
+        return torch.stack(
+            [
+                obs + model.delta_normalizer.unnormalize(member(plain_inputs(model, obs, action)))
+                for member, obs in zip(members, observation, strict=True)
+            ]
+        )
+
+    def bf16():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return model.predict(observation, action)
+
+    return {"ensemble": lambda: model.predict(observation, action), "loop": looped, "bf16": bf16}
+
+
+def gemm(dtype: torch.dtype, size: int = 2048) -> tuple[Callable, int]:
+    """A ``size``^3 matmul and its FLOP count: the peak that every timing is compared to."""
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
+    return (lambda: a @ b), 2 * size**3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smoke run: 5k rows")
+    parser.add_argument("--rows", type=int, default=100_000)
+    parser.add_argument("--repeats", type=int, default=2, help="epochs timed per variant")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    if args.quick:
+        args.rows = 5_000
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rows = synthetic_rows(args.rows)
+    sizes = (1, 3, 5)
+    models = {size: fitted_model(size, rows) for size in sizes}
+    row_flops = flops_per_row(OBSERVATION_DIM, ACTION_DIM, HIDDEN)
+    candidates = 700
+
+    # Forward: every variant interleaved with the fp32 / bf16 GEMMs it is compared to.
+    functions, flops = {}, {}
+    for dtype in (torch.float32, torch.bfloat16):
+        functions[f"gemm {dtype}"], flops[f"gemm {dtype}"] = gemm(dtype)
+    for size, model in models.items():
+        for name, function in forward_variants(model, candidates).items():
+            functions[f"{name} E={size}"] = function
+            flops[f"{name} E={size}"] = size * candidates * row_flops
+    with torch.no_grad():
+        seconds = fastest(functions, repeats=10 if args.quick else 50)
+    speed = {name: flops[name] / seconds[name] / 1e9 for name in functions}
+    peak32, peak16 = speed["gemm torch.float32"], speed["gemm torch.bfloat16"]
+
+    # Fit: one epoch a variant, interleaved, with the fp32 GEMM timed in the same rounds.
+    epochs = {"gemm": gemm(torch.float32)[0]}
+    for size, model in models.items():
+        epochs[f"ensemble E={size}"] = ensemble_epoch(model, rows, 500)
+        epochs[f"loop E={size}"] = looped_epoch(model, rows, 500)
+    epoch_seconds = fastest(epochs, args.repeats)
+    fit_peak = flops["gemm torch.float32"] / epoch_seconds["gemm"] / 1e9
+
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, observation {OBSERVATION_DIM}, "
+        f"action {ACTION_DIM}, hidden {HIDDEN}, fastest of the interleaved repeats"
+    )
+    print(
+        f"\nForward, {candidates} candidates a member (fp32 GEMM peak {peak32:.0f} GFLOP/s, "
+        f"bf16 {peak16:.0f}, same rounds):"
+    )
+    print(
+        "| E | ensemble GFLOP/s | % fp32 peak | plain loop GFLOP/s | ensemble / loop speed |"
+        " bf16 autocast GFLOP/s | % bf16 peak |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for size in sizes:
+        ensemble, loop, bf16 = (speed[f"{name} E={size}"] for name in ("ensemble", "loop", "bf16"))
+        print(
+            f"| {size} | {ensemble:.0f} | {ensemble / peak32:.0%} | {loop:.0f} | "
+            f"{ensemble / loop:.2f} | {bf16:.0f} | {bf16 / peak16:.0%} |"
+        )
+    print(
+        f"\nFit, one epoch over {args.rows} transitions, batch 500 a member, Adam "
+        f"(fp32 GEMM peak {fit_peak:.0f} GFLOP/s, same rounds):"
+    )
+    print(
+        "| E | ensemble epoch (s) | ratio to E=1 | % fp32 peak | plain loop epoch (s) |"
+        " ensemble / loop time |"
+    )
+    print("|---|---|---|---|---|---|")
+    single = epoch_seconds["ensemble E=1"]
+    for size in sizes:
+        ensemble, loop = epoch_seconds[f"ensemble E={size}"], epoch_seconds[f"loop E={size}"]
+        efficiency = 3 * size * args.rows * row_flops / ensemble / 1e9 / fit_peak
+        print(
+            f"| {size} | {ensemble:.2f} | {ensemble / single:.2f} | {efficiency:.0%} | "
+            f"{loop:.2f} | {ensemble / loop:.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+"""The learned dynamics of PDDM: a vectorized ensemble of MLPs, its normalizers and its fitting."""
+
+from pddm_torchrl.models.ensemble import EnsembleDynamics, EnsembleLinear, ensemble_mlp
+from pddm_torchrl.models.fit import SymmetryAugmentation, evaluate, fit, train_epoch
+from pddm_torchrl.models.normalizer import Normalizer
+
+__all__ = [
+    "EnsembleDynamics",
+    "EnsembleLinear",
+    "Normalizer",
+    "SymmetryAugmentation",
+    "ensemble_mlp",
+    "evaluate",
+    "fit",
+    "train_epoch",
+]

@@ -1,0 +1,234 @@
+"""Fitting an :class:`~pddm_torchrl.models.EnsembleDynamics` to transitions (Algorithm 1)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import ReplayBuffer
+from tqdm.auto import tqdm
+
+from pddm_torchrl.models.ensemble import EnsembleDynamics
+
+
+class SymmetryAugmentation:
+    """An ``augment`` hook for :func:`fit` that adds the mirror image of every transition.
+
+    Returns the rows followed by the same rows with ``observation_map`` applied to the
+    observation and to the next observation (actions unchanged), so the data doubles. The
+    baoding task's ball swap is such a map: swapping the two balls is a symmetry of the
+    dynamics.
+
+    Args:
+        observation_map (callable): ``[*B, D] -> [*B, D]``, a symmetry of the dynamics.
+        observation_key (NestedKey): defaults to ``"observation"``.
+        next_observation_key (NestedKey): defaults to ``("next", "observation")``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict(
+        ...     {"observation": torch.tensor([[1.0, 2.0]]), "action": torch.zeros(1, 1),
+        ...      ("next", "observation"): torch.tensor([[3.0, 4.0]])}, [1])
+        >>> augmented = SymmetryAugmentation(lambda obs: obs.flip(-1))(rows)
+        >>> augmented["observation"]
+        tensor([[1., 2.],
+                [2., 1.]])
+    """
+
+    def __init__(
+        self,
+        observation_map: Callable[[torch.Tensor], torch.Tensor],
+        observation_key: NestedKey = "observation",
+        next_observation_key: NestedKey = ("next", "observation"),
+    ):
+        self.observation_map = observation_map
+        self.keys = (observation_key, next_observation_key)
+
+    def __call__(self, rows: TensorDictBase) -> TensorDictBase:
+        mirrored = rows.clone(recurse=False)
+        for key in self.keys:
+            mirrored.set(key, self.observation_map(rows.get(key)))
+        return torch.cat([rows, mirrored], dim=0)
+
+
+def fit(
+    model: EnsembleDynamics,
+    data: ReplayBuffer | TensorDictBase,
+    epochs: int,
+    batch_size: int = 500,
+    lr: float = 1e-3,
+    *,
+    warm_start: bool = False,
+    optimizer: torch.optim.Optimizer | None = None,
+    validation_fraction: float = 0.1,
+    augment: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    update_normalizers: bool = True,
+    generator: torch.Generator | None = None,
+    progress: bool = True,
+) -> TensorDictBase:
+    """Fit every member of ``model`` to the transitions in ``data`` (paper, Algorithm 1 and
+    appendix: MSE on normalized deltas, Adam with learning rate ``1e-3``, batches of 500).
+
+    The rows (``model.in_keys`` and ``model.out_keys``, i.e. ``"observation"``, ``"action"``
+    and ``("next", "observation")`` in TorchRL's layout) are read from a replay buffer or a
+    tensordict and split at random into a training and a validation set. ``augment`` is applied
+    to the training rows, the normalizer statistics are refreshed from them, and the weights are
+    re-initialized unless ``warm_start``. Each epoch is one pass over the training rows in which
+    every member follows its own random order, so the members see different minibatches (the
+    paper's ensemble); all members take each gradient step in one vectorized computation.
+
+    Args:
+        model (EnsembleDynamics): the ensemble, fitted in place.
+        data (ReplayBuffer or TensorDictBase): the transitions, any batch shape.
+        epochs (int): passes over the training rows (Table 1 of the paper: 40).
+        batch_size (int): rows per member per gradient step. Defaults to 500.
+        lr (float): Adam learning rate of the optimizer built when ``optimizer`` is ``None``.
+            Defaults to ``1e-3``.
+
+    Keyword Args:
+        warm_start (bool): keep the current weights instead of drawing new ones (the paper's
+            ablation finds little difference). Defaults to ``False``.
+        optimizer (torch.optim.Optimizer, optional): an optimizer over ``model.parameters()``
+            to keep across calls; its state is cleared when the weights are re-initialized.
+        validation_fraction (float): share of rows held out, in ``[0, 1)``. Defaults to 0.1.
+        augment (callable, optional): ``TensorDict[N] -> TensorDict[N']`` applied to the
+            training rows, e.g. :class:`SymmetryAugmentation`.
+        update_normalizers (bool): refresh the normalizer statistics from the training rows.
+            Defaults to ``True``.
+        generator (torch.Generator, optional): the source of the split and minibatch order.
+        progress (bool): show a tqdm progress bar. Defaults to ``True``.
+
+    Returns:
+        TensorDict of batch size ``[epochs]``: ``"train_loss"`` and ``"validation_loss"``, each
+        ``[epochs, E]`` (one loss per member, in normalized delta units); the validation loss is
+        NaN when ``validation_fraction`` is 0.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> observation, action = torch.randn(1000, 3), torch.randn(1000, 2)
+        >>> rows = TensorDict({"observation": observation, "action": action,
+        ...     ("next", "observation"): observation + 0.1 * action.sum(-1, keepdim=True)}, [1000])
+        >>> model = EnsembleDynamics(3, 2, hidden_sizes=(32, 32))
+        >>> losses = fit(model, rows, epochs=2, batch_size=100, progress=False)
+        >>> losses["train_loss"].shape
+        torch.Size([2, 3])
+    """
+    _check_fit_arguments(epochs, batch_size, validation_fraction)
+    keys = (*model.in_keys, *model.out_keys)
+    device = next(model.parameters()).device
+    train_rows, validation_rows = _split(
+        _transitions(data, keys).to(device), validation_fraction, generator
+    )
+    if augment is not None:
+        train_rows = _transitions(augment(train_rows), keys)
+    train = [train_rows.get(key) for key in keys]
+    validation = [validation_rows.get(key) for key in keys]
+    if update_normalizers:
+        model.update_normalizers_(*train)
+    if optimizer is None:
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    if not warm_start:
+        model.reset_parameters()
+        optimizer.state.clear()
+    losses = TensorDict(
+        {
+            "train_loss": torch.empty(epochs, model.ensemble_size),
+            "validation_loss": torch.empty(epochs, model.ensemble_size),
+        },
+        batch_size=[epochs],
+    )
+    bar = tqdm(range(epochs), desc="fit", disable=not progress)
+    for epoch in bar:
+        losses["train_loss"][epoch] = train_epoch(model, optimizer, train, batch_size, generator)
+        losses["validation_loss"][epoch] = evaluate(model, validation, batch_size)
+        if progress:
+            bar.set_postfix(
+                train=f"{losses['train_loss'][epoch].mean():.4g}",
+                validation=f"{losses['validation_loss'][epoch].mean():.4g}",
+            )
+    return losses
+
+
+def train_epoch(
+    model: EnsembleDynamics,
+    optimizer: torch.optim.Optimizer,
+    rows: list[torch.Tensor],
+    batch_size: int,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """One pass over ``rows`` in which each member draws its own random minibatches.
+
+    Args:
+        model (EnsembleDynamics): the ensemble.
+        optimizer (torch.optim.Optimizer): steps all members at once.
+        rows (list of Tensor): observation ``[N, D]``, action ``[N, A]``, next observation
+            ``[N, D]``.
+        batch_size (int): rows per member per step (the last step takes the remainder).
+        generator (torch.Generator, optional): the source of the orders.
+
+    Returns:
+        Tensor: shape ``[E]``, each member's loss averaged over the epoch's rows.
+    """
+    num_rows = rows[0].shape[0]
+    noise = torch.rand(model.ensemble_size, num_rows, generator=generator)
+    orders = noise.argsort(dim=1).to(rows[0].device)
+    total = torch.zeros(model.ensemble_size, device=rows[0].device)
+    for indices in orders.split(batch_size, dim=1):
+        loss = model.loss(*(tensor[indices] for tensor in rows))
+        optimizer.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        optimizer.step()
+        total += loss.detach() * indices.shape[1]
+    return total / num_rows
+
+
+@torch.no_grad()
+def evaluate(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int) -> torch.Tensor:
+    """Every member's loss on all of ``rows`` (observation, action, next observation), ``[E]``;
+    NaN for no rows."""
+    num_rows = rows[0].shape[0]
+    total = torch.zeros(model.ensemble_size, device=rows[0].device)
+    for chunk in zip(*(tensor.split(batch_size) for tensor in rows), strict=True):
+        total += model.loss(*(tensor.unsqueeze(0) for tensor in chunk)) * chunk[0].shape[0]
+    return total / num_rows
+
+
+def _transitions(data: ReplayBuffer | TensorDictBase, keys: tuple[NestedKey, ...]) -> TensorDict:
+    """The rows of ``data`` as a flat ``TensorDict[N]`` holding only ``keys``."""
+    if isinstance(data, ReplayBuffer):
+        if len(data) == 0:
+            raise ValueError("Cannot fit a dynamics model to an empty replay buffer.")
+        data = data[:]
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(
+            f"fit reads a TensorDictReplayBuffer or a TensorDict, got {type(data).__name__}."
+        )
+    missing = [key for key in keys if key not in data.keys(include_nested=True)]
+    if missing:
+        raise KeyError(
+            f"The transitions lack the entries {missing}; fit needs {list(keys)} "
+            f"(TorchRL layout: observation, action, ('next', observation))."
+        )
+    return data.select(*keys).reshape(-1).to_tensordict()
+
+
+def _split(
+    rows: TensorDict, validation_fraction: float, generator: torch.Generator | None
+) -> tuple[TensorDict, TensorDict]:
+    """A random split into training and validation rows; at least one training row."""
+    num_validation = min(int(round(validation_fraction * rows.shape[0])), rows.shape[0] - 1)
+    order = torch.randperm(rows.shape[0], generator=generator).to(rows.device)
+    return rows[order[num_validation:]], rows[order[:num_validation]]
+
+
+def _check_fit_arguments(epochs: int, batch_size: int, validation_fraction: float) -> None:
+    if epochs <= 0:
+        raise ValueError(f"epochs must be a positive integer, got {epochs}.")
+    if batch_size <= 0:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size}.")
+    if not 0.0 <= validation_fraction < 1.0:
+        raise ValueError(f"validation_fraction must lie in [0, 1), got {validation_fraction}.")

@@ -1,0 +1,506 @@
+"""Ensemble dynamics model: shapes, vectorization, normalization, fitting, checkpoints."""
+
+import copy
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import CatTensors, Compose, DMControlEnv, DoubleToFloat, TransformedEnv
+
+from pddm_torchrl.models import (
+    EnsembleDynamics,
+    EnsembleLinear,
+    Normalizer,
+    SymmetryAugmentation,
+    fit,
+)
+
+D, A, E = 5, 3, 3
+HIDDEN = (16, 16)
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These small models run fastest, and least disturbed by a busy machine, on one thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_model(**kwargs) -> EnsembleDynamics:
+    options = {"ensemble_size": E, "hidden_sizes": HIDDEN, **kwargs}
+    return EnsembleDynamics(D, A, **options)
+
+
+def with_random_statistics(model: EnsembleDynamics) -> EnsembleDynamics:
+    """Give every normalizer non-trivial statistics so that tests exercise them."""
+    for normalizer in (
+        model.observation_normalizer,
+        model.action_normalizer,
+        model.delta_normalizer,
+    ):
+        normalizer.loc.normal_()
+        normalizer.scale.uniform_(0.5, 2.0)
+    return model
+
+
+def transitions(step, num_rows: int, scale: float = 1.0, seed: int = 0) -> TensorDict:
+    """Rows ``(s, a, step(s, a))`` with ``s ~ N(0, scale^2)`` and ``a ~ U(-1, 1)``."""
+    generator = torch.Generator().manual_seed(seed)
+    observation = scale * torch.randn(num_rows, D, generator=generator)
+    action = 2 * torch.rand(num_rows, A, generator=generator) - 1
+    return TensorDict(
+        {
+            "observation": observation,
+            "action": action,
+            ("next", "observation"): step(observation, action),
+        },
+        batch_size=[num_rows],
+    )
+
+
+def linear_system(seed: int = 1):
+    generator = torch.Generator().manual_seed(seed)
+    state_matrix = 0.3 * torch.randn(D, D, generator=generator) / math.sqrt(D)
+    input_matrix = torch.randn(A, D, generator=generator)
+    return lambda s, a: s + s @ state_matrix + a @ input_matrix
+
+
+def nonlinear_system(s, a):
+    """A pendulum-like system: each coordinate pair turns by a state- and action-driven step."""
+    drive = torch.sin(s.roll(1, dims=-1)) + a.sum(-1, keepdim=True) * torch.tanh(s)
+    return s + 0.1 * drive
+
+
+def member_as_sequential(model: EnsembleDynamics, member: int) -> nn.Sequential:
+    """A plain ``nn.Sequential`` holding member ``member``'s weights."""
+    layers = []
+    for module in model.network:
+        if isinstance(module, EnsembleLinear):
+            linear = nn.Linear(module.weight.shape[1], module.weight.shape[2])
+            linear.weight.data.copy_(module.weight[member].T)
+            linear.bias.data.copy_(module.bias[member, 0])
+            layers.append(linear)
+        else:
+            layers.append(copy.deepcopy(module))
+    return nn.Sequential(*layers)
+
+
+def looped_prediction(model: EnsembleDynamics, observation, action, member: int):
+    """Member ``member``'s prediction, computed step by step with plain modules."""
+    obs_n = (observation - model.observation_normalizer.loc) / model.observation_normalizer.scale
+    act_n = (action - model.action_normalizer.loc) / model.action_normalizer.scale
+    delta_n = member_as_sequential(model, member)(torch.cat([obs_n, act_n], -1))
+    return observation + delta_n * model.delta_normalizer.scale + model.delta_normalizer.loc
+
+
+# ---- shapes and the rank rule ----
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (2, 4)])
+def test_shared_start_shapes(batch):
+    model = make_model()
+    out = model.predict(torch.randn(*batch, D), torch.randn(*batch, A))
+    assert out.shape == (E, *batch, D)
+    assert out.dtype == torch.float32
+
+
+@pytest.mark.parametrize("batch", [(), (7,), (2, 4)])
+def test_per_member_shapes(batch):
+    model = make_model()
+    observation = torch.randn(E, *batch, D)
+    assert model.predict(observation, torch.randn(*batch, A)).shape == (E, *batch, D)
+    assert model.predict_per_member(observation, torch.randn(E, *batch, A)).shape == (
+        E,
+        *batch,
+        D,
+    )
+
+
+def test_shared_start_gives_every_member_the_same_state():
+    model = with_random_statistics(make_model())
+    observation, action = torch.randn(6, D), torch.randn(6, A)
+    shared = model.predict(observation, action)
+    per_member = model.predict(observation.expand(E, 6, D), action)
+    both = model.predict_per_member(observation.expand(E, 6, D), action.expand(E, 6, A))
+    torch.testing.assert_close(shared, per_member)
+    torch.testing.assert_close(shared, both)
+
+
+def test_batch_shapes_broadcast():
+    model = make_model()
+    out = model.predict(torch.randn(1, D), torch.randn(9, A))
+    assert out.shape == (E, 9, D)
+
+
+@pytest.mark.parametrize(
+    "observation_shape, action_shape, match",
+    [
+        ((4, D + 1), (4, A), "last dimension 5"),
+        ((4, D), (4, A + 1), "last dimension 3"),
+        ((E + 1, 4, D), (4, A), "leading member dimension of size 3"),
+        ((2, 3, 4, D), (4, A), r"got observation \(2, 3, 4, 5\) and action \(4, 3\)"),
+        ((4, D), (5, A), "do not broadcast"),
+    ],
+)
+def test_wrong_shapes_name_expected_and_received(observation_shape, action_shape, match):
+    model = make_model()
+    with pytest.raises(ValueError, match=match):
+        model.predict(torch.randn(observation_shape), torch.randn(action_shape))
+
+
+def test_predict_per_member_rejects_shared_action():
+    model = make_model()
+    with pytest.raises(ValueError, match=r"action \[3, \*B, 3\]"):
+        model.predict_per_member(torch.randn(E, 4, D), torch.randn(4, A))
+    with pytest.raises(ValueError, match="leading member dimension"):
+        model.predict_per_member(torch.randn(E, 4, D), torch.randn(2, 4, A))
+
+
+def test_normalized_delta_rejects_other_member_counts():
+    model = make_model()
+    with pytest.raises(ValueError, match="leading member dimension of size 1 or 3"):
+        model.normalized_delta(torch.randn(2, 4, D), torch.randn(2, 4, A))
+
+
+def test_forward_writes_next_observation():
+    model = make_model()
+    observation, action = torch.randn(6, D), torch.randn(6, A)
+    td = TensorDict({"observation": observation, "action": action}, batch_size=[6])
+    out = model(td)
+    assert out.batch_size == (E, 6)
+    torch.testing.assert_close(out["next", "observation"], model.predict(observation, action))
+    per_member = TensorDict({"observation": torch.randn(E, 6, D), "action": action}, [])
+    assert model(per_member) is per_member
+    assert per_member["next", "observation"].shape == (E, 6, D)
+
+
+def test_forward_uses_custom_keys():
+    model = make_model(
+        observation_key="state", action_key=("agent", "act"), next_observation_key="predicted"
+    )
+    assert model.in_keys == ["state", ("agent", "act")]
+    assert model.out_keys == ["predicted"]
+    td = TensorDict({"state": torch.randn(D), ("agent", "act"): torch.randn(A)}, [])
+    assert model(td)["predicted"].shape == (E, D)
+
+
+def test_forward_missing_key_names_it():
+    model = make_model()
+    with pytest.raises(KeyError, match="'action'"):
+        model(TensorDict({"observation": torch.randn(4, D)}, [4]))
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"ensemble_size": 0}, {"hidden_sizes": (16, -1)}, {"ensemble_size": 1.5}]
+)
+def test_bad_constructor_arguments(kwargs):
+    with pytest.raises(ValueError, match="positive integer"):
+        make_model(**kwargs)
+
+
+# ---- vectorized computation ----
+
+
+def test_vectorized_equals_looped():
+    model = with_random_statistics(make_model())
+    observation, action = torch.randn(E, 11, D), torch.randn(11, A)
+    vectorized = model.predict(observation, action)
+    for member in range(E):
+        expected = looped_prediction(model, observation[member], action, member)
+        torch.testing.assert_close(vectorized[member], expected, atol=1e-5, rtol=1e-5)
+
+
+def test_members_get_independent_gradients():
+    model = make_model()
+    batch = transitions(linear_system(), 8)
+    losses = model.loss(
+        *(batch[key][None] for key in ("observation", "action", ("next", "observation")))
+    )
+    losses[1].backward()
+    for layer in model.network:
+        if isinstance(layer, EnsembleLinear):
+            assert layer.weight.grad[1].abs().sum() > 0
+            assert layer.weight.grad[[0, 2]].abs().sum() == 0
+
+
+def test_compiles_without_graph_breaks():
+    model = make_model()
+    compiled = torch.compile(model.predict, fullgraph=True, backend="eager")
+    observation, action = torch.randn(E, 4, D), torch.randn(4, A)
+    torch.testing.assert_close(compiled(observation, action), model.predict(observation, action))
+
+
+def test_bfloat16_autocast_returns_float32_close_to_float32():
+    model = with_random_statistics(make_model())
+    observation, action = torch.randn(E, 32, D), torch.randn(32, A)
+    reference = model.predict(observation, action)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low_precision = model.predict(observation, action)
+    assert low_precision.dtype == torch.float32
+    delta_scale = (reference - observation).abs().max()
+    assert (low_precision - reference).abs().max() < 0.05 * delta_scale
+
+
+# ---- normalization ----
+
+
+def test_normalizer_constant_columns_are_safe():
+    normalizer = Normalizer(3)
+    data = torch.stack([torch.randn(50), torch.full((50,), 4.0), torch.zeros(50)], -1)
+    normalizer.update_(data)
+    assert normalizer.scale[1:].tolist() == [1.0, 1.0]
+    normalized = normalizer.normalize(torch.randn(10, 3) * 100)
+    assert torch.isfinite(normalized).all()
+    torch.testing.assert_close(normalizer.normalize(data)[:, 1:], torch.zeros(50, 2))
+
+
+def test_normalizer_rejects_wrong_shape():
+    with pytest.raises(ValueError, match=r"\[N >= 1, 3\].*\(10, 4\)"):
+        Normalizer(3).update_(torch.randn(10, 4))
+
+
+def test_normalizer_statistics_are_buffers():
+    model = make_model()
+    buffer_names = {name for name, _ in model.named_buffers()}
+    assert {
+        f"{name}_normalizer.{stat}"
+        for name in ("observation", "action", "delta")
+        for stat in ("loc", "scale")
+    } == buffer_names
+    assert not any("normalizer" in name for name, _ in model.named_parameters())
+
+
+def test_predictions_invariant_to_rescaling_input_columns():
+    rows = transitions(nonlinear_system, 400)
+    model = make_model()
+    fit(model, rows, epochs=2, batch_size=100, progress=False)
+    column_scale = torch.ones(D)
+    column_scale[2] = 1000.0
+    action_scale = torch.ones(A)
+    action_scale[0] = 0.001
+    rescaled = rows.clone()
+    rescaled["observation"] = rows["observation"] * column_scale
+    rescaled["next", "observation"] = rows["next", "observation"] * column_scale
+    rescaled["action"] = rows["action"] * action_scale
+    model.update_normalizers_(rows["observation"], rows["action"], rows["next", "observation"])
+    twin = copy.deepcopy(model)
+    twin.update_normalizers_(
+        rescaled["observation"], rescaled["action"], rescaled["next", "observation"]
+    )
+    original = model.predict(rows["observation"][:20], rows["action"][:20])
+    prediction = twin.predict(rescaled["observation"][:20], rescaled["action"][:20])
+    torch.testing.assert_close(prediction / column_scale, original, rtol=1e-4, atol=1e-4)
+
+
+def test_constant_columns_fit_without_nan():
+    rows = transitions(linear_system(), 300)
+    rows["observation"][:, 0] = 2.0
+    rows["next", "observation"][:, 0] = 2.0
+    rows["action"][:, 1] = 0.0
+    model = make_model()
+    losses = fit(model, rows, epochs=2, batch_size=100, progress=False)
+    assert torch.isfinite(losses["train_loss"]).all()
+    assert torch.isfinite(losses["validation_loss"]).all()
+    prediction = model.predict(10 * torch.randn(8, D), 10 * torch.randn(8, A))
+    assert torch.isfinite(prediction).all()
+
+
+# ---- fitting ----
+
+
+@pytest.mark.parametrize(
+    "system, num_rows, epochs, threshold",
+    [(linear_system(), 2000, 15, 0.01), (nonlinear_system, 3000, 30, 0.08)],
+    ids=["linear", "nonlinear"],
+)
+def test_learns_known_dynamics(system, num_rows, epochs, threshold):
+    model = make_model(hidden_sizes=(64, 64))
+    rows = transitions(system, num_rows)
+    losses = fit(model, rows, epochs=epochs, batch_size=50, progress=False)
+    # Normalized delta units: predicting the mean delta scores 1.
+    assert losses["validation_loss"][-1].max() < threshold
+    assert (losses["train_loss"][-1] < losses["train_loss"][0]).all()
+    test_rows = transitions(system, 200, seed=7)
+    prediction = model.predict(test_rows["observation"], test_rows["action"])
+    delta = test_rows["next", "observation"] - test_rows["observation"]
+    error = (prediction - test_rows["next", "observation"]).pow(2).mean()
+    assert error < threshold * delta.var(0).mean() * 2
+
+
+def test_members_disagree_more_off_data():
+    system = linear_system()
+    model = make_model(hidden_sizes=(64, 64))
+    fit(model, transitions(system, 2000), epochs=10, batch_size=50, progress=False)
+    on_data = transitions(system, 200, seed=3)
+    off_data = transitions(system, 200, scale=10.0, seed=3)
+    disagreement = [
+        model.predict(rows["observation"], rows["action"]).std(0).mean()
+        for rows in (on_data, off_data)
+    ]
+    assert 0 < disagreement[0] < disagreement[1]
+
+
+def test_members_see_different_minibatches():
+    model = make_model()
+    for layer in model.network:
+        if isinstance(layer, EnsembleLinear):
+            layer.weight.data[:] = layer.weight.data[0]
+            layer.bias.data[:] = layer.bias.data[0]
+    rows = transitions(linear_system(), 200)
+    identical = model.predict(rows["observation"], rows["action"])
+    torch.testing.assert_close(identical[1], identical[0])
+    fit(model, rows, epochs=1, batch_size=20, warm_start=True, progress=False)
+    after = model.predict(rows["observation"], rows["action"])
+    assert not torch.allclose(after[1], after[0])
+    assert not torch.allclose(after[2], after[0])
+
+
+def test_fit_result_and_warm_start_options():
+    rows = transitions(linear_system(), 300)
+    model = make_model()
+    losses = fit(model, rows, epochs=3, batch_size=100, progress=False)
+    assert losses.batch_size == (3,)
+    assert losses["train_loss"].shape == losses["validation_loss"].shape == (3, E)
+    before = copy.deepcopy(model.state_dict())
+    fit(model, rows, epochs=1, lr=0.0, warm_start=True, progress=False)
+    torch.testing.assert_close(model.network[0].weight, before["network.0.weight"])
+    fit(model, rows, epochs=1, lr=0.0, warm_start=False, progress=False)
+    assert not torch.allclose(model.network[0].weight, before["network.0.weight"])
+
+
+def test_fit_keeps_a_given_optimizer():
+    rows = transitions(linear_system(), 300)
+    model = make_model()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    fit(model, rows, epochs=1, optimizer=optimizer, progress=False)
+    assert len(optimizer.state) == len(list(model.parameters()))
+    step = optimizer.state[model.network[0].weight]["step"].item()
+    fit(model, rows, epochs=1, optimizer=optimizer, warm_start=True, progress=False)
+    assert optimizer.state[model.network[0].weight]["step"].item() > step
+
+
+def test_fit_without_validation_reports_nan():
+    model = make_model()
+    losses = fit(
+        model, transitions(linear_system(), 100), epochs=1, validation_fraction=0.0, progress=False
+    )
+    assert torch.isnan(losses["validation_loss"]).all()
+    assert torch.isfinite(losses["train_loss"]).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"epochs": 0}, "epochs"),
+        ({"epochs": 1, "batch_size": 0}, "batch_size"),
+        ({"epochs": 1, "validation_fraction": 1.0}, r"\[0, 1\)"),
+    ],
+)
+def test_fit_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fit(make_model(), transitions(linear_system(), 50), progress=False, **kwargs)
+
+
+def test_fit_names_missing_entries():
+    rows = transitions(linear_system(), 50).exclude(("next", "observation"))
+    with pytest.raises(KeyError, match="'next', 'observation'"):
+        fit(make_model(), rows, epochs=1, progress=False)
+
+
+def test_augmentation_that_drops_an_entry_is_named():
+    rows = transitions(linear_system(), 50)
+    with pytest.raises(KeyError, match="'action'"):
+        fit(make_model(), rows, epochs=1, augment=lambda r: r.exclude("action"), progress=False)
+
+
+def test_augmentation_applies_to_training_rows_only():
+    rows = transitions(linear_system(), 200)
+    seen = []
+
+    def mirror(train_rows):
+        seen.append(train_rows.shape[0])
+        return SymmetryAugmentation(torch.neg)(train_rows)
+
+    model = make_model()
+    fit(model, rows, epochs=1, validation_fraction=0.25, augment=mirror, progress=False)
+    assert seen == [150]
+    # The mirrored copy makes the observation statistics symmetric about zero.
+    torch.testing.assert_close(model.observation_normalizer.loc, torch.zeros(D), atol=1e-6, rtol=0)
+
+
+def test_symmetry_augmentation_maps_both_observations():
+    rows = transitions(linear_system(), 4)
+    augmented = SymmetryAugmentation(lambda obs: obs.flip(-1))(rows)
+    assert augmented.shape == (8,)
+    torch.testing.assert_close(augmented["observation"][4:], rows["observation"].flip(-1))
+    torch.testing.assert_close(
+        augmented["next", "observation"][4:], rows["next", "observation"].flip(-1)
+    )
+    torch.testing.assert_close(augmented["action"][4:], rows["action"])
+
+
+def test_learned_variance():
+    rows = transitions(nonlinear_system, 1000)
+    rows["next", "observation"] += 0.05 * torch.randn_like(rows["observation"])
+    model = make_model(learn_variance=True)
+    losses = fit(model, rows, epochs=8, batch_size=100, progress=False)
+    assert (losses["train_loss"][-1] < losses["train_loss"][0]).all()
+    mean, log_variance = model.normalized_delta(
+        rows["observation"][None, :10], rows["action"][None, :10]
+    )
+    assert mean.shape == log_variance.shape == (E, 10, D)
+    assert (log_variance <= model.max_log_variance[:, None]).all()
+    assert (log_variance >= model.min_log_variance[:, None]).all()
+    assert model.predict(rows["observation"][:10], rows["action"][:10]).shape == (E, 10, D)
+
+
+# ---- checkpoints and TorchRL data ----
+
+
+def test_state_dict_round_trip():
+    model = with_random_statistics(make_model())
+    restored = make_model()
+    restored.load_state_dict(model.state_dict())
+    observation, action = torch.randn(5, D), torch.randn(5, A)
+    torch.testing.assert_close(
+        restored.predict(observation, action), model.predict(observation, action)
+    )
+
+
+@pytest.mark.parametrize("observation_dim, action_dim", [(D + 1, A), (D, A + 2)])
+def test_loading_other_sizes_names_both_shapes(observation_dim, action_dim):
+    other = EnsembleDynamics(observation_dim, action_dim, ensemble_size=E, hidden_sizes=HIDDEN)
+    with pytest.raises(ValueError) as error:
+        make_model().load_state_dict(other.state_dict())
+    message = str(error.value)
+    assert f"observation_dim={observation_dim}, action_dim={action_dim}" in message
+    assert f"observation_dim={D}, action_dim={A}" in message
+
+
+def test_fit_from_replay_buffer_of_env_rollout():
+    env = TransformedEnv(
+        DMControlEnv("cartpole", "balance"),
+        Compose(CatTensors(["position", "velocity"], "observation"), DoubleToFloat()),
+    )
+    env.set_seed(0)
+    rollout = env.rollout(300, break_when_any_done=False)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+    buffer.extend(rollout)
+    model = EnsembleDynamics(5, 1, ensemble_size=2, hidden_sizes=(32, 32))
+    losses = fit(model, buffer, epochs=15, batch_size=50, progress=False)
+    assert losses["validation_loss"][-1].max() < 0.5 * losses["validation_loss"][0].min()
+    torch.testing.assert_close(
+        model.observation_normalizer.loc, rollout["observation"].mean(0), atol=0.2, rtol=0.1
+    )
+    prediction = model(rollout[:10].clone())
+    assert prediction["next", "observation"].shape == (2, 10, 5)
