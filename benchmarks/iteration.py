@@ -16,6 +16,7 @@ step) and the fit cost (``epochs`` passes over the data gathered so far).
 Usage::
 
     python benchmarks/iteration.py [--num-envs 6] [--steps 20] [--total 100000]
+        [--model-dtype bfloat16]
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def main() -> None:
     parser.add_argument("--fit-rows", type=int, default=10_000)
     parser.add_argument("--total", type=int, default=100_000)
     parser.add_argument("--random-rollouts", type=int, default=20)
+    parser.add_argument("--model-dtype", choices=["float32", "bfloat16"], default="float32")
     args = parser.parse_args()
     torch.set_num_threads(2)
 
@@ -71,7 +73,7 @@ def main() -> None:
             "num_samples": BAODING["N"],
             "gamma": BAODING["gamma"],
             "beta": BAODING["beta"],
-            "model_dtype": None,
+            "model_dtype": args.model_dtype,
         }
     )
     planner = make_planner(planner_cfg, model, reward, env.action_spec)
@@ -114,7 +116,10 @@ def main() -> None:
         total_s += fit_s + collect_s + checkpoint_s * data_size / len(rows)
         data_size += per_iteration
 
-    print(f"num_envs {args.num_envs}, torch threads {torch.get_num_threads()}")
+    print(
+        f"num_envs {args.num_envs}, planner model dtype {args.model_dtype}, "
+        f"torch threads {torch.get_num_threads()}"
+    )
     rows_50k = 50_000 / 1000
     table = [
         ("planning", f"{plan_ms:.1f} ms / step", steps_per_env * plan_ms / 1000),
