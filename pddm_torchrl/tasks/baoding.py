@@ -206,7 +206,6 @@ class BaodingBalls(PDDMTask):
         super().__init__(BaodingReward(), random=random)
         self.rest_qpos = np.array(rest_qpos, dtype=np.float64)
         self.direction = direction
-        self.step_count = 0
 
     def targets(self) -> np.ndarray:
         """The current targets' ``(x, y)``, shape ``[2, 2]`` (see :func:`target_positions`)."""
@@ -219,20 +218,9 @@ class BaodingBalls(PDDMTask):
             physics.named.data.qpos[ball][:2] += self.random.uniform(
                 -START_JITTER, START_JITTER, size=2
             )
-        self.step_count = 0
-        self._show_targets(physics)
 
-    def before_step(self, action, physics) -> None:
-        """Apply the action and advance the targets by one step, before the physics steps.
-
-        The observation after the step, and so the reward of the transition, carry the new
-        targets; moving the markers before the physics step keeps the rendered frame in sync.
-        """
-        super().before_step(action, physics)
-        self.step_count += 1
-        self._show_targets(physics)
-
-    def _show_targets(self, physics) -> None:
+    def update_goal(self, physics) -> None:
+        """Move the target markers to the targets of step :attr:`step_count`."""
         height = BaodingReward.target_height
         for marker, (x, y) in zip(TARGET_MARKERS, self.targets(), strict=True):
             physics.named.data.mocap_pos[marker] = (x, y, height)

@@ -75,6 +75,8 @@ class PDDMTask(base.Task):
         self.reward_module = reward
         self.layout = reward.layout
         self._last_action = np.zeros(reward.action_dim)
+        #: Control steps taken in the current episode (time-varying goals are indexed by it).
+        self.step_count = 0
         self._reward = 0.0
         self._terminated = False
 
@@ -85,21 +87,34 @@ class PDDMTask(base.Task):
         )
 
     def before_step(self, action, physics) -> None:
-        """Clip the action to ``[-1, 1]`` and map it affinely onto the actuators' ranges."""
+        """Clip the action to ``[-1, 1]``, map it affinely onto the actuators' ranges, count the
+        step and advance a time-varying goal (:meth:`update_goal`)."""
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         low, high = physics.model.actuator_ctrlrange.T
         physics.set_control(low + 0.5 * (action + 1.0) * (high - low))
         self._last_action = action
+        self.step_count += 1
+        self.update_goal(physics)
 
     # ---- episodes ----
     def initialize_episode(self, physics) -> None:
         self._last_action = np.zeros(self.reward_module.action_dim)
+        self.step_count = 0
         self.sample_episode(physics)
+        self.update_goal(physics)
         super().initialize_episode(physics)
 
     def sample_episode(self, physics) -> None:
         """Set the initial state and the goal of a new episode, drawing from ``self.random``."""
         raise NotImplementedError
+
+    def update_goal(self, physics) -> None:
+        """Move a time-varying goal (and its marker) to step :attr:`step_count`.
+
+        Called after :meth:`sample_episode` and before every physics step, so the observation
+        after a step, and so the reward of the transition, carry the new goal, and rendered
+        frames show it. Tasks with a fixed goal leave it as it is (a no-op).
+        """
 
     # ---- observations ----
     def observation_pieces(self, physics) -> list[np.ndarray]:

@@ -389,7 +389,6 @@ class Handwriting(PDDMTask):
         self.start_xy = np.array(start_xy, dtype=np.float64)
         self.trajectory = trajectory
         self.stroke = self.start_xy + figure_eight(np.arange(STROKE_STEPS))
-        self.step_count = 0
 
     def stroke_points(self, first: int, count: int) -> np.ndarray:
         """Stroke points ``first`` to ``first + count - 1`` (m, paper frame), ``[count, 2]``."""
@@ -404,20 +403,9 @@ class Handwriting(PDDMTask):
                 random_stroke_coefficients(self.random), np.arange(STROKE_STEPS)
             )
             self.stroke = self.start_xy + offsets
-        self.step_count = 0
-        self._show_target(physics)
 
-    def before_step(self, action, physics) -> None:
-        """Apply the action and advance the target by one stroke point, before the physics steps.
-
-        The observation after the step, and so the reward of the transition, carry the new
-        target; moving the marker before the physics step keeps the rendered frame in sync.
-        """
-        super().before_step(action, physics)
-        self.step_count += 1
-        self._show_target(physics)
-
-    def _show_target(self, physics) -> None:
+    def update_goal(self, physics) -> None:
+        """Move the target marker to stroke point :attr:`step_count`."""
         target = self.stroke_points(self.step_count, 1)[0] + PAPER_CENTRE
         physics.named.data.mocap_pos["target"] = (*target, PAPER_TOP)
 
