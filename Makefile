@@ -1,10 +1,11 @@
-# Two entry points on a fresh machine: `make run` (main job) and `make test` (whole suite).
+# Two entry points on a fresh machine: `make run` (main job: a short PDDM training run) and
+# `make test` (whole suite). `make demo` writes scripted rollout videos of the four tasks.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: venv run test lint bench
+.PHONY: venv run demo test lint bench
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +18,9 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 run: venv
+	$(PY) recipes/train.py +task=valve profile=quick
+
+demo: venv
 	$(PY) recipes/demo.py
 
 test: venv

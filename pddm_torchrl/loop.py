@@ -14,11 +14,13 @@ import time
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import RandomPolicy
+from tqdm import tqdm
 
 from pddm_torchrl.envs import make_env
 from pddm_torchrl.models import EnsembleDynamics, SymmetryAugmentation
@@ -117,6 +119,44 @@ def make_collector(
     if cfg.name == "multi_sync":
         return MultiSyncCollector([env_fn] * cfg.num_workers, policy, **common)
     raise ValueError(f"collector.name must be 'single' or 'multi_sync', got {cfg.name!r}.")
+
+
+class CollectionProgress(TensorDictModuleBase):
+    """A policy wrapper that advances a tqdm bar by the number of env steps of each call.
+
+    :meth:`start` opens a bar for one batch and :meth:`close` ends it; outside a batch, and
+    in the copies that worker processes of a multi-process collector receive (the bar is not
+    pickled), calls are passed through silently.
+
+    Args:
+        policy (TensorDictModuleBase): the wrapped policy (its primer and weights are found by
+            the collector through this module's submodules).
+        desc (str): the bar's label.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase, desc: str = "collect"):
+        super().__init__()
+        self.policy = policy
+        self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
+        self.desc = desc
+        self._bar = None
+
+    def start(self, total: int) -> None:
+        self._bar = tqdm(total=total, desc=self.desc, unit="step")
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        self._bar = None
+
+    def __getstate__(self):
+        return {**super().__getstate__(), "_bar": None}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        if self._bar is not None:
+            self._bar.update(tensordict.numel())
+        return tensordict
 
 
 def collect_random(env: EnvBase, frames: int) -> TensorDictBase:

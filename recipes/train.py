@@ -27,6 +27,7 @@ from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import latest_run, load_checkpoint, save_checkpoint
 from pddm_torchrl.envs import make_env, make_reward
 from pddm_torchrl.loop import (
+    CollectionProgress,
     collect_random,
     episode_metrics,
     evaluate_episodes,
@@ -122,7 +123,8 @@ def main(cfg: DictConfig) -> None:
         state["optimizer"] = optimizer.state_dict()
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
 
-    collector = make_collector(cfg.collector, env_fn, planner, frames_per_batch=R * T)
+    policy = CollectionProgress(planner)  # a progress bar of env steps (in this process)
+    collector = make_collector(cfg.collector, env_fn, policy, frames_per_batch=R * T)
     collector.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1))
     batches = iter(collector)
     for iteration in range(state["iteration"] + 1, cfg.iterations + 1):
@@ -143,7 +145,9 @@ def main(cfg: DictConfig) -> None:
         fitted = time.perf_counter()
         # lines 4-9: R rollouts of T steps, planning with MPC on the model at every step;
         # line 10: append them to D.
+        policy.start(total=R * T)
         batch = next(batches)
+        policy.close()
         dataset.extend(batch.reshape(-1))
         collected = time.perf_counter()
 

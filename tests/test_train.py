@@ -57,6 +57,12 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
         assert len(videos) == 2 and all(video.stat().st_size > 0 for video in videos)
 
 
+def test_multi_sync_collector_run(tmp_path):
+    train("+task=valve", "profile=tiny", "collector=multi_sync", f"runs_root={tmp_path}")
+    rows = read_metrics(only_run(tmp_path, "valve"))
+    assert [int(row["iteration"]) for row in rows] == [1, 2]
+
+
 def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     overrides = ["+task=valve", "profile=tiny", f"runs_root={tmp_path}", "task.rollout_length=8"]
     process = subprocess.Popen(
