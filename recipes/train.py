@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
 from pddm_torchrl import config as configuration
-from pddm_torchrl.checkpoint import latest_run, load_checkpoint, save_checkpoint
+from pddm_torchrl.checkpoint import find_checkpoint, latest_run, load_checkpoint, save_checkpoint
 from pddm_torchrl.envs import make_env, make_reward
 from pddm_torchrl.loop import (
     CollectionProgress,
@@ -54,12 +54,7 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
     run_dir = (
         latest_run(cfg.runs_root, cfg.task.name) if cfg.resume is True else pathlib.Path(cfg.resume)
     )
-    saved_file = run_dir / "checkpoint" / "config.yaml"
-    if not saved_file.exists():
-        saved_file = run_dir / "checkpoint.old" / "config.yaml"
-    saved = OmegaConf.load(saved_file) if saved_file.exists() else None
-    if saved is None:
-        raise FileNotFoundError(f"resume={cfg.resume}: no checkpoint config in {run_dir}.")
+    saved = OmegaConf.load(find_checkpoint(run_dir) / "config.yaml")
     if saved.task.name != cfg.task.name:
         raise ValueError(
             f"resume={cfg.resume}: the run in {run_dir} trained task {saved.task.name!r}, "
