@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
-from pddm_torchrl.envs import make_env
+from pddm_torchrl.envs import make_env, make_reward
 from pddm_torchrl.models import EnsembleDynamics, SymmetryAugmentation
 from pddm_torchrl.planners import (
     CEMPlanner,
@@ -81,6 +81,22 @@ def make_planner(
     return PLANNERS[cfg.name](
         world_model, reward, action_spec, model_dtype=MODEL_DTYPES[dtype], **options
     )
+
+
+def make_agent(
+    cfg: DictConfig, task: str, options: dict
+) -> tuple[TaskReward, EnsembleDynamics, PlannerBase]:
+    """The reward, the ensemble (sized from the task's specs) and the planner of a run.
+
+    ``cfg`` holds the run's ``model`` and ``planner`` groups; ``options`` are the task options.
+    """
+    probe = make_env(task, **options)
+    observation_dim = probe.observation_spec["observation"].shape[-1]
+    reward = make_reward(task)
+    model = make_model(cfg.model, observation_dim, probe.action_spec.shape[-1])
+    planner = make_planner(cfg.planner, model, reward, probe.action_spec)
+    probe.close()
+    return reward, model, planner
 
 
 def make_augmentation(name: str | None):

@@ -20,8 +20,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pddm_torchrl.checkpoint import find_checkpoint
-from pddm_torchrl.envs import make_env, make_reward
-from pddm_torchrl.loop import evaluate_episodes, make_model, make_planner
+from pddm_torchrl.loop import evaluate_episodes, make_agent
 
 
 @hydra.main(config_path="../conf", config_name="evaluate", version_base=None)
@@ -31,13 +30,8 @@ def main(cfg: DictConfig) -> None:
     run = OmegaConf.load(checkpoint / "config.yaml")
     task = run.task.name
     options = {**run.task.eval_options, **cfg.task_options}
-    probe = make_env(task, **options)
-    reward = make_reward(task)
-    model = make_model(
-        run.model, probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
-    )
+    reward, model, planner = make_agent(run, task, options)
     model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
-    planner = make_planner(run.planner, model, reward, probe.action_spec)
     length = cfg.episode_length or run.task.rollout_length
     name = "_".join([task, *(f"{key}-{value}" for key, value in options.items()), f"T{length}"])
     out_dir = run_dir / "evaluation"

@@ -25,18 +25,16 @@ from torchrl.record.loggers import get_logger
 
 from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import find_checkpoint, latest_run, load_checkpoint, save_checkpoint
-from pddm_torchrl.envs import make_env, make_reward
 from pddm_torchrl.loop import (
     CollectionProgress,
     collect_random,
     episode_metrics,
     evaluate_episodes,
+    make_agent,
     make_augmentation,
     make_batched_env,
     make_buffer,
     make_collector,
-    make_model,
-    make_planner,
     planner_ms_per_step,
     write_metrics_csv,
 )
@@ -85,12 +83,7 @@ def main(cfg: DictConfig) -> None:
         T,
         cfg.collector.env_batch,
     )
-    probe = make_env(task, **options)
-    reward = make_reward(task)
-    model = make_model(
-        cfg.model, probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
-    )
-    planner = make_planner(cfg.planner, model, reward, probe.action_spec)
+    reward, model, planner = make_agent(cfg, task, options)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.lr)
     augment = make_augmentation(cfg.model.augment)
     dataset = make_buffer(capacity=cfg.buffer_size)
