@@ -75,12 +75,15 @@ def make_planner(
         raise ValueError(f"planner.name must be one of {sorted(PLANNERS)}, got {cfg.name!r}.")
     options = OmegaConf.to_container(cfg, resolve=True)
     options.pop("name")
-    dtype = options.pop("model_dtype", None)
-    if dtype not in MODEL_DTYPES:
-        raise ValueError(f"planner.model_dtype must be one of {list(MODEL_DTYPES)}, got {dtype!r}.")
-    return PLANNERS[cfg.name](
-        world_model, reward, action_spec, model_dtype=MODEL_DTYPES[dtype], **options
-    )
+    dtype = compute_dtype("planner.model_dtype", options.pop("model_dtype", None))
+    return PLANNERS[cfg.name](world_model, reward, action_spec, model_dtype=dtype, **options)
+
+
+def compute_dtype(key: str, name: str | None) -> torch.dtype | None:
+    """The torch dtype of a config's compute precision ``name`` (``None`` means float32)."""
+    if name not in MODEL_DTYPES:
+        raise ValueError(f"{key} must be one of {list(MODEL_DTYPES)}, got {name!r}.")
+    return MODEL_DTYPES[name]
 
 
 def make_agent(

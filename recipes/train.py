@@ -28,6 +28,7 @@ from pddm_torchrl.checkpoint import find_checkpoint, latest_run, load_checkpoint
 from pddm_torchrl.loop import (
     CollectionProgress,
     collect_random,
+    compute_dtype,
     episode_metrics,
     evaluate_episodes,
     make_agent,
@@ -86,6 +87,7 @@ def main(cfg: DictConfig) -> None:
     reward, model, planner = make_agent(cfg, task, options)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.lr)
     augment = make_augmentation(cfg.model.augment)
+    fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
     dataset = make_buffer(capacity=cfg.buffer_size)
     logger = get_logger(
         cfg.logger.backend,
@@ -128,6 +130,7 @@ def main(cfg: DictConfig) -> None:
             optimizer=optimizer,
             validation_fraction=cfg.model.validation_fraction,
             augment=augment,
+            compute_dtype=fit_dtype,
         )
         collector.update_policy_weights_()
         fitted = time.perf_counter()

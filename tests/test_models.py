@@ -337,6 +337,19 @@ def test_learns_known_dynamics(system, num_rows, epochs, threshold):
     assert error < threshold * delta.var(0).mean() * 2
 
 
+def test_bfloat16_fit_learns_as_well_as_float32():
+    rows = transitions(linear_system(), 2000)
+    final = {}
+    for dtype in (None, torch.bfloat16):
+        torch.manual_seed(0)
+        model = make_model(hidden_sizes=(64, 64))
+        losses = fit(model, rows, epochs=15, batch_size=50, progress=False, compute_dtype=dtype)
+        assert all(parameter.dtype == torch.float32 for parameter in model.parameters())
+        final[dtype] = losses["validation_loss"][-1].max()
+    assert final[torch.bfloat16] < 0.01
+    assert final[torch.bfloat16] < 1.5 * final[None]
+
+
 def test_members_disagree_more_off_data():
     system = linear_system()
     model = make_model(hidden_sizes=(64, 64))

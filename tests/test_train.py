@@ -101,6 +101,7 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     [
         (["+task=valve", "planner.horizon=-1"], "planner.horizon must be a positive integer"),
         (["+task=valve", "planner=annealing"], "annealing"),
+        (["+task=valve", "model.fit_dtype=int8"], "model.fit_dtype must be one of"),
         (["+task=pen"], "pen"),
         ([], "No task selected: add \\+task=<name>"),
         (["+task=valve", "num_envs=3"], "multiple of num_envs"),

@@ -68,6 +68,7 @@ def fit(
     update_normalizers: bool = True,
     generator: torch.Generator | None = None,
     progress: bool = True,
+    compute_dtype: torch.dtype | None = None,
 ) -> TensorDictBase:
     """Fit every member of ``model`` to the transitions in ``data`` (paper, Algorithm 1 and
     appendix: MSE on normalized deltas, Adam with learning rate ``1e-3``, batches of 500).
@@ -100,6 +101,10 @@ def fit(
             Defaults to ``True``.
         generator (torch.Generator, optional): the source of the split and minibatch order.
         progress (bool): show a tqdm progress bar. Defaults to ``True``.
+        compute_dtype (torch.dtype, optional): run the training steps' matrix products under
+            ``torch.autocast`` in this dtype (``torch.bfloat16``: about 2x faster on CPUs with
+            AMX); the weights, the optimizer state and the validation loss stay in float32.
+            Defaults to ``None`` (float32 throughout).
 
     Returns:
         TensorDict of batch size ``[epochs]``: ``"train_loss"`` and ``"validation_loss"``, each
@@ -143,7 +148,9 @@ def fit(
     )
     bar = tqdm(range(epochs), desc="fit", disable=not progress)
     for epoch in bar:
-        losses["train_loss"][epoch] = train_epoch(model, optimizer, train, batch_size, generator)
+        losses["train_loss"][epoch] = train_epoch(
+            model, optimizer, train, batch_size, generator, compute_dtype
+        )
         losses["validation_loss"][epoch] = evaluate(model, validation, batch_size)
         if progress:
             bar.set_postfix(
@@ -159,6 +166,7 @@ def train_epoch(
     rows: list[torch.Tensor],
     batch_size: int,
     generator: torch.Generator | None = None,
+    compute_dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
     """One pass over ``rows`` in which each member draws its own random minibatches.
 
@@ -169,16 +177,19 @@ def train_epoch(
             ``[N, D]``.
         batch_size (int): rows per member per step (the last step takes the remainder).
         generator (torch.Generator, optional): the source of the orders.
+        compute_dtype (torch.dtype, optional): the autocast dtype of the forward pass
+            (``None``: float32).
 
     Returns:
         Tensor: shape ``[E]``, each member's loss averaged over the epoch's rows.
     """
-    num_rows = rows[0].shape[0]
+    num_rows, device = rows[0].shape[0], rows[0].device
     noise = torch.rand(model.ensemble_size, num_rows, generator=generator)
-    orders = noise.argsort(dim=1).to(rows[0].device)
-    total = torch.zeros(model.ensemble_size, device=rows[0].device)
+    orders = noise.argsort(dim=1).to(device)
+    total = torch.zeros(model.ensemble_size, device=device)
     for indices in orders.split(batch_size, dim=1):
-        loss = model.loss(*(tensor[indices] for tensor in rows))
+        with torch.autocast(device.type, dtype=compute_dtype, enabled=compute_dtype is not None):
+            loss = model.loss(*(tensor[indices] for tensor in rows))
         optimizer.zero_grad(set_to_none=True)
         loss.sum().backward()
         optimizer.step()
