@@ -17,6 +17,7 @@ from pddm_torchrl.models import (
     SymmetryAugmentation,
     fit,
 )
+from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks
 
 D, A, E = 5, 3, 3
 HIDDEN = (16, 16)
@@ -218,6 +219,27 @@ def test_vectorized_equals_looped():
     for member in range(E):
         expected = looped_prediction(model, observation[member], action, member)
         torch.testing.assert_close(vectorized[member], expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("shared_input", [False, True])
+def test_row_chunked_product_equals_per_member_product(shared_input):
+    """In inference, 3 members on 2 threads split the rows in 2 chunks; the output is the same."""
+    layer = EnsembleLinear(3, D, 7)
+    x = torch.randn(1 if shared_input else 3, 2 * MIN_CHUNK_ROWS, D)
+    expected = torch.stack(
+        [x[0 if shared_input else e] @ layer.weight[e] + layer.bias[e] for e in range(3)]
+    )
+    torch.set_num_threads(2)
+    try:
+        assert balanced_row_chunks(3, x.shape[1], torch.get_num_threads()) == 2
+        with torch.no_grad():
+            chunked = layer(x)
+        trained = layer(x)  # with autograd: one batched product
+    finally:
+        torch.set_num_threads(1)
+    torch.testing.assert_close(chunked, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(trained, expected, atol=1e-5, rtol=1e-5)
+    assert trained.requires_grad
 
 
 def test_members_get_independent_gradients():

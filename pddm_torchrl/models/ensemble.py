@@ -18,8 +18,14 @@ class EnsembleLinear(nn.Module):
     """``E`` independent affine layers applied as one batched matrix product.
 
     Member ``e`` computes ``x[e] @ weight[e] + bias[e]``, which is ``nn.Linear`` with weight
-    ``weight[e].T`` and bias ``bias[e, 0]``. All members run in one ``torch.baddbmm`` call, in
-    the forward and in the backward pass.
+    ``weight[e].T`` and bias ``bias[e, 0]``. All members run in one batched matrix product, in
+    the forward and in the backward pass. PyTorch's CPU batched GEMM shares the batch out among
+    the threads, so ``E > 1`` members on ``T`` threads keep them all busy only when ``T``
+    divides ``E``. Otherwise, in inference (no autograd, no autocast: the planner's float32
+    rollouts), the rows are split into :func:`balanced_row_chunks` chunks, making the batch
+    ``E * chunks`` a multiple of ``T`` (3 members on 2 threads: the model's forward from 54% to
+    67% of the fp32 GEMM peak, ``docs/results.md``). Training (the split costs 9-16% there) and
+    bfloat16 autocast (oneDNN threads its GEMMs otherwise) keep the single batched product.
 
     Args:
         ensemble_size (int): the number of members ``E``.
@@ -49,13 +55,50 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Shape ``[E, N, K]`` (or ``[1, N, K]``, shared by all members) to ``[E, N, H]``."""
-        return torch.baddbmm(self.bias, x.expand(self.weight.shape[0], -1, -1), self.weight)
+        ensemble_size, rows = self.weight.shape[0], x.shape[-2]
+        chunks = 1
+        if not (torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type)):
+            chunks = balanced_row_chunks(ensemble_size, rows, intra_op_threads())
+        if chunks == 1:
+            return torch.baddbmm(self.bias, x.expand(ensemble_size, -1, -1), self.weight)
+        chunked = torch.matmul(x.unflatten(-2, (chunks, rows // chunks)), self.weight.unsqueeze(1))
+        return chunked.add_(self.bias.unsqueeze(1)).flatten(1, 2)
 
     def extra_repr(self) -> str:
         ensemble_size, in_features, out_features = self.weight.shape
         return (
             f"ensemble_size={ensemble_size}, in_features={in_features}, out_features={out_features}"
         )
+
+
+@torch.compiler.assume_constant_result
+def intra_op_threads() -> int:
+    """``torch.get_num_threads()``, read as a constant by ``torch.compile`` (no graph break)."""
+    return torch.get_num_threads()
+
+
+#: The fewest rows a chunk of :func:`balanced_row_chunks` may hold.
+MIN_CHUNK_ROWS = 64
+
+
+def balanced_row_chunks(ensemble_size: int, rows: int, threads: int) -> int:
+    """Into how many chunks to split ``rows`` so that ``ensemble_size * chunks`` batched GEMMs
+    share out evenly over ``threads``; ``1`` (no split) when the split is not exact or would
+    leave chunks of fewer than :data:`MIN_CHUNK_ROWS` rows, and for one member (a single GEMM
+    is threaded by itself).
+
+    Examples:
+        >>> balanced_row_chunks(3, 700, threads=2), balanced_row_chunks(4, 700, threads=2)
+        (2, 1)
+        >>> balanced_row_chunks(1, 700, threads=2)
+        1
+        >>> balanced_row_chunks(3, 701, threads=2)
+        1
+    """
+    chunks = threads // math.gcd(ensemble_size, threads)
+    if ensemble_size == 1 or rows % chunks or rows // chunks < MIN_CHUNK_ROWS:
+        return 1
+    return chunks
 
 
 def ensemble_mlp(
