@@ -4,7 +4,8 @@ At the baoding sizes (observation 40, action 24, hidden 2 x 500) it measures, in
 
 - one training epoch over 100k transitions (batch 500 per member, Adam) for E = 1, 3, 5
   members with :func:`pddm_torchrl.models.train_epoch`, as a ratio to E = 1 and to a plain
-  PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer);
+  PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer),
+  and under bfloat16 autocast (``fit(compute_dtype=torch.bfloat16)``);
 - the forward throughput of :meth:`EnsembleDynamics.predict` at the planner's shape (each
   member rolls 700 candidates from its own state), as a share of the fp32 GEMM peak (a 2048^3
   matmul) timed in the same rounds, against the plain loop, and under bfloat16 autocast against
@@ -81,9 +82,9 @@ def plain_inputs(model: EnsembleDynamics, observation, action) -> torch.Tensor:
     return torch.cat([observation, model.action_normalizer.normalize(action)], -1)
 
 
-def ensemble_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int):
+def ensemble_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int, dtype=None):
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    return lambda: train_epoch(model, optimizer, rows, batch_size)
+    return lambda: train_epoch(model, optimizer, rows, batch_size, compute_dtype=dtype)
 
 
 def looped_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int):
@@ -171,6 +172,7 @@ def main() -> None:
     for size, model in models.items():
         epochs[f"ensemble E={size}"] = ensemble_epoch(model, rows, 500)
         epochs[f"loop E={size}"] = looped_epoch(model, rows, 500)
+        epochs[f"bf16 E={size}"] = ensemble_epoch(model, rows, 500, torch.bfloat16)
     epoch_seconds = fastest(epochs, args.repeats)
     fit_peak = flops["gemm torch.float32"] / epoch_seconds["gemm"] / 1e9
 
@@ -199,16 +201,18 @@ def main() -> None:
     )
     print(
         "| E | ensemble epoch (s) | ratio to E=1 | % fp32 peak | plain loop epoch (s) |"
-        " ensemble / loop time |"
+        " ensemble / loop time | bf16 autocast epoch (s) | fp32 / bf16 time |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     single = epoch_seconds["ensemble E=1"]
     for size in sizes:
-        ensemble, loop = epoch_seconds[f"ensemble E={size}"], epoch_seconds[f"loop E={size}"]
+        ensemble, loop, bf16 = (
+            epoch_seconds[f"{name} E={size}"] for name in ("ensemble", "loop", "bf16")
+        )
         efficiency = 3 * size * args.rows * row_flops / ensemble / 1e9 / fit_peak
         print(
             f"| {size} | {ensemble:.2f} | {ensemble / single:.2f} | {efficiency:.0%} | "
-            f"{loop:.2f} | {ensemble / loop:.2f} |"
+            f"{loop:.2f} | {ensemble / loop:.2f} | {bf16:.2f} | {ensemble / bf16:.2f} |"
         )
 
 
