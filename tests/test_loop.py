@@ -1,7 +1,10 @@
 """Unit tests of the Algorithm 1 glue: config profiles and checks, episode metrics, checkpoints."""
 
+import pathlib
+
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
@@ -10,6 +13,8 @@ from pddm_torchrl.config import apply_profile, known_tasks, overridden_keys, val
 from pddm_torchrl.loop import episode_metrics, make_buffer
 from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.rewards import VALVE_LAYOUT, ValveReward
+
+CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
 
 
 def base_config(**task):
@@ -32,6 +37,13 @@ def test_every_paper_task_has_a_config():
     assert {"valve", "cube", "cube8", "handwriting", "handwriting_arbitrary", "baoding"} <= set(
         known_tasks()
     )
+
+
+@pytest.mark.parametrize(("task", "noise_std"), [("valve", 0.5), ("baoding", 0.9), ("cube", 0.9)])
+def test_mppi_noise_std_comes_from_the_task_or_the_default(task, noise_std):
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = compose("config", [f"+task={task}"])
+    assert cfg.planner.noise_std == noise_std
 
 
 def test_profile_applies_except_where_the_command_line_spoke():
