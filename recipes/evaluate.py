@@ -2,10 +2,12 @@
 
     python recipes/evaluate.py run_dir=runs/baoding/<run> episodes=5 episode_length=1000
     python recipes/evaluate.py run_dir=runs/baoding/<run> +task_options.direction=cw  # repurposing
+    python recipes/evaluate.py run_dir=runs/valve/<run> +planner.model_dtype=bfloat16  # in bf16
 
 The model trained on the run's task is reused as is; ``task_options`` change the task at run
 time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
-without training. Prints the success rate and writes the metrics to
+without training; ``planner`` entries replace the run's planner settings (precision, samples,
+noise). Prints the success rate and writes the metrics to
 ``<run_dir>/evaluation/<task>_<options>_T<length>.json`` and, with ``video=true``, an mp4 of
 the first episode beside it.
 """
@@ -28,12 +30,14 @@ def main(cfg: DictConfig) -> None:
     run_dir = pathlib.Path(cfg.run_dir)
     checkpoint = find_checkpoint(run_dir)
     run = OmegaConf.load(checkpoint / "config.yaml")
+    run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
     options = {**run.task.eval_options, **cfg.task_options}
     reward, model, planner = make_agent(run, task, options)
     model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
     length = cfg.episode_length or run.task.rollout_length
-    name = "_".join([task, *(f"{key}-{value}" for key, value in options.items()), f"T{length}"])
+    changes = {**options, **cfg.planner}
+    name = "_".join([task, *(f"{key}-{value}" for key, value in changes.items()), f"T{length}"])
     out_dir = run_dir / "evaluation"
     torch.manual_seed(cfg.seed)
     metrics = evaluate_episodes(

@@ -161,6 +161,7 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
             "episodes=2",
             "episode_length=12",
             "+task_options.direction=cw",
+            "+planner.model_dtype=bfloat16",
             "video=true",
         ],
         cwd=ROOT,
@@ -172,3 +173,4 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     assert "success rate" in result.stdout
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
+    assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12.mp4"
