@@ -189,7 +189,7 @@ def collect_random(env: EnvBase, frames: int) -> TensorDictBase:
 
 
 def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, float]:
-    """Return, success rate and drop rate of the complete episodes in a collected batch.
+    """Return, length, success rate and drop rate of the complete episodes in a batch.
 
     An episode is complete when its last transition is ``done`` (a drop or the time limit);
     success follows ``reward.episode_success`` (``docs/tasks.md``).
@@ -200,9 +200,10 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
     last = (lengths - 1).clamp_min(0)
     rows = torch.arange(len(lengths))
     complete = trajectories["next", "done"].squeeze(-1)[rows, last] & (lengths > 0)
-    returns, successes, drops = [], [], []
+    returns, successes, drops, steps = [], [], [], []
     for index in torch.nonzero(complete).flatten().tolist():
         length = int(lengths[index])
+        steps.append(length)
         episode = trajectories[index, :length]
         terminated = episode["next", "terminated"].squeeze(-1)
         returns.append(float(episode["next", "reward"].sum()))
@@ -212,6 +213,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         return {
             "episodes": 0,
             "episode_reward": math.nan,
+            "episode_length": math.nan,
             "success_rate": math.nan,
             "drop_rate": math.nan,
         }
@@ -219,6 +221,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
     return {
         "episodes": count,
         "episode_reward": sum(returns) / count,
+        "episode_length": sum(steps) / count,
         "success_rate": sum(successes) / count,
         "drop_rate": sum(drops) / count,
     }

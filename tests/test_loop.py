@@ -94,7 +94,13 @@ def test_episode_metrics_count_complete_episodes_only():
         batch_size=[5],
     )
     metrics = episode_metrics(batch, ValveReward())
-    assert metrics == {"episodes": 1, "episode_reward": 3.0, "success_rate": 1.0, "drop_rate": 0.0}
+    assert metrics == {
+        "episodes": 1,
+        "episode_reward": 3.0,
+        "episode_length": 3.0,
+        "success_rate": 1.0,
+        "drop_rate": 0.0,
+    }
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path):
