@@ -11,3 +11,7 @@ gamma: 20
 beta: 0.7
 ensemble_size: 3  # M
 epochs: 40  # E
+# Not in the paper (the original code used 0.9): MPPI's noise std in normalized action units.
+# At 0.9 the planner dropped the balls as fast as random actions; 0.3 learned to hold them
+# (docs/results.md, "Baoding learning").
+noise_std: 0.3
