@@ -26,6 +26,8 @@ PANELS = {
     "drop_rate": "drop rate",
     "validation_loss": "model validation loss",
 }
+#: The panels drawn unless others are asked for.
+DEFAULT_PANELS = ("episode_reward", "success_rate")
 
 
 def read_metrics(run_dir: pathlib.Path) -> dict[str, list[float]]:
@@ -42,7 +44,7 @@ def plot_runs(
     run_dirs: list[pathlib.Path],
     out: pathlib.Path,
     title: str | None = None,
-    panels: tuple[str, ...] = ("episode_reward", "success_rate"),
+    panels: tuple[str, ...] = DEFAULT_PANELS,
 ) -> None:
     unknown = sorted(set(panels) - set(PANELS))
     if unknown:
@@ -74,7 +76,7 @@ def main() -> None:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("learning_curve.png"))
     parser.add_argument("--title")
     parser.add_argument(
-        "--panels", nargs="+", default=["episode_reward", "success_rate"], choices=list(PANELS)
+        "--panels", nargs="+", default=list(DEFAULT_PANELS), choices=list(PANELS)
     )
     args = parser.parse_args()
     plot_runs(args.runs, args.out, args.title, tuple(args.panels))
