@@ -75,9 +75,7 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=pathlib.Path)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("learning_curve.png"))
     parser.add_argument("--title")
-    parser.add_argument(
-        "--panels", nargs="+", default=list(DEFAULT_PANELS), choices=list(PANELS)
-    )
+    parser.add_argument("--panels", nargs="+", default=list(DEFAULT_PANELS), choices=list(PANELS))
     args = parser.parse_args()
     plot_runs(args.runs, args.out, args.title, tuple(args.panels))
     print(f"wrote {args.out}")
