@@ -37,7 +37,8 @@ PLANNERS: dict[str, type[PlannerBase]] = {
     "cem": CEMPlanner,
     "random_shooting": RandomShootingPlanner,
 }
-MODEL_DTYPES = {None: None, "float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}
+#: Config names of the compute precisions (planner.model_dtype, model.fit_dtype).
+COMPUTE_DTYPES = {None: None, "float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}
 ENV_BATCHES = {"serial": SerialEnv, "parallel": ParallelEnv}
 
 
@@ -81,9 +82,9 @@ def make_planner(
 
 def compute_dtype(key: str, name: str | None) -> torch.dtype | None:
     """The torch dtype of a config's compute precision ``name`` (``None`` means float32)."""
-    if name not in MODEL_DTYPES:
-        raise ValueError(f"{key} must be one of {list(MODEL_DTYPES)}, got {name!r}.")
-    return MODEL_DTYPES[name]
+    if name not in COMPUTE_DTYPES:
+        raise ValueError(f"{key} must be one of {list(COMPUTE_DTYPES)}, got {name!r}.")
+    return COMPUTE_DTYPES[name]
 
 
 def make_agent(
