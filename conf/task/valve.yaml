@@ -12,5 +12,5 @@ beta: 0.6
 ensemble_size: 3  # M
 epochs: 40  # E
 # Not in the paper (the original code used 0.9 everywhere): MPPI's noise std in normalized
-# action units. 0.5 holds the valve at the goal better (docs/results.md, "Valve learning").
-noise_std: 0.5
+# action units. 0.3 holds the valve at the goal better (docs/results.md, "Valve learning").
+noise_std: 0.3
