@@ -7,7 +7,7 @@ rollouts_per_iteration: 20  # R
 rollout_length: 200  # T
 horizon: 7  # H
 num_samples: 200  # N
-gamma: 10
+gamma: 10  # Table 1; planner.gamma=5 holds >= 80% success here (docs/results.md)
 beta: 0.6
 ensemble_size: 3  # M
 epochs: 40  # E
