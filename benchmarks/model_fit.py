@@ -27,6 +27,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import EnsembleDynamics, train_epoch
 
 OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
@@ -143,7 +144,15 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--repeats", type=int, default=2, help="epochs timed per variant")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--system-malloc",
+        action="store_true",
+        help="keep glibc's default thresholds (skip retain_freed_memory, as the recipes do "
+        "with retain_freed_memory=false)",
+    )
     args = parser.parse_args()
+    if not args.system_malloc:
+        retain_freed_memory()
     if args.quick:
         args.rows = 5_000
     torch.set_num_threads(args.threads)

@@ -28,6 +28,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
+from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.planners import CEMPlanner, FilteredMPPIPlanner, RandomShootingPlanner
 
@@ -178,7 +179,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="baoding, 1 env only")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--system-malloc",
+        action="store_true",
+        help="keep glibc's default thresholds (skip retain_freed_memory, as the recipes do "
+        "with retain_freed_memory=false)",
+    )
     args = parser.parse_args()
+    if not args.system_malloc:
+        retain_freed_memory()
     torch.set_num_threads(2)
     torch.manual_seed(0)
     peak = {name: gemm_peak_flops(dtype or torch.float32) for name, dtype in DTYPES.items()}

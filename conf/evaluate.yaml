@@ -7,6 +7,7 @@ task_options: {}            # merged over the run's task.eval_options (e.g. dire
 planner: {}                 # merged over the run's planner settings (e.g. model_dtype: bfloat16)
 seed: 12345
 video: true                 # mp4 of the first episode in <run_dir>/evaluation/
+retain_freed_memory: true   # glibc keeps freed blocks for reuse (pddm_torchrl/memory.py)
 
 hydra:
   run:

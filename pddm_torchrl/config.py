@@ -59,6 +59,10 @@ def validate(cfg: DictConfig) -> None:
         _positive(cfg, key)
     for key in ("iterations", "eval_episodes"):
         _positive(cfg, key, allow_zero=True)
+    if not isinstance(cfg.retain_freed_memory, bool):
+        raise ValueError(
+            f"retain_freed_memory must be true or false, got {cfg.retain_freed_memory!r}."
+        )
     if cfg.task.rollouts_per_iteration % cfg.num_envs:
         raise ValueError(
             f"task.rollouts_per_iteration ({cfg.task.rollouts_per_iteration}) must be a multiple "

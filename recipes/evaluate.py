@@ -23,10 +23,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from pddm_torchrl.checkpoint import find_checkpoint
 from pddm_torchrl.loop import evaluate_episodes, make_agent
+from pddm_torchrl.memory import retain_freed_memory
 
 
 @hydra.main(config_path="../conf", config_name="evaluate", version_base=None)
 def main(cfg: DictConfig) -> None:
+    if cfg.retain_freed_memory:
+        retain_freed_memory()
     run_dir = pathlib.Path(cfg.run_dir)
     checkpoint = find_checkpoint(run_dir)
     run = OmegaConf.load(checkpoint / "config.yaml")

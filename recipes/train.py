@@ -39,6 +39,7 @@ from pddm_torchrl.loop import (
     planner_ms_per_step,
     write_metrics_csv,
 )
+from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import fit
 
 
@@ -68,6 +69,8 @@ def main(cfg: DictConfig) -> None:
     configuration.require_task(cfg)
     configuration.apply_profile(cfg, HydraConfig.get().overrides.task)
     configuration.validate(cfg)
+    if cfg.retain_freed_memory:
+        retain_freed_memory()
     run_dir, cfg, resuming = resolve_run(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)

@@ -24,6 +24,7 @@ def base_config(**task):
             "random_rollouts": 2,
             "num_envs": 2,
             "eval_episodes": 0,
+            "retain_freed_memory": True,
             "task": {"rollouts_per_iteration": 4, "rollout_length": 10, **task},
             "planner": {"horizon": 7, "num_samples": 10},
             "model": {"epochs": 2},
@@ -61,6 +62,7 @@ def test_profile_applies_except_where_the_command_line_spoke():
         ("task.rollout_length", 0, "task.rollout_length must be a positive integer"),
         ("num_envs", 3, "multiple of num_envs"),
         ("iterations", -2, "iterations must be a non-negative integer"),
+        ("retain_freed_memory", "yes", "retain_freed_memory must be true or false"),
     ],
 )
 def test_validate_names_the_bad_key(key, value, message):

@@ -17,7 +17,7 @@ from pddm_torchrl.models import (
     SymmetryAugmentation,
     fit,
 )
-from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks
+from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks, frozen_weights
 
 D, A, E = 5, 3, 3
 HIDDEN = (16, 16)
@@ -240,6 +240,27 @@ def test_row_chunked_product_equals_per_member_product(shared_input):
     torch.testing.assert_close(chunked, expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(trained, expected, atol=1e-5, rtol=1e-5)
     assert trained.requires_grad
+
+
+def test_frozen_weights_builds_the_row_split_layout_once_a_block():
+    layer = EnsembleLinear(3, D, 7)
+    x = torch.randn(3, 2 * MIN_CHUNK_ROWS, D)
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            with frozen_weights():
+                first = layer(x)
+                layer.weight.add_(1.0)  # breaks the block's promise: the cached layout is used
+                inside = layer(x)
+            after = layer(x)
+            with frozen_weights():
+                next_block = layer(x)
+    finally:
+        torch.set_num_threads(1)
+    expected = torch.stack([x[e] @ layer.weight[e] + layer.bias[e] for e in range(3)])
+    torch.testing.assert_close(inside, first)
+    torch.testing.assert_close(after, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(next_block, expected, atol=1e-5, rtol=1e-5)
 
 
 def test_members_get_independent_gradients():

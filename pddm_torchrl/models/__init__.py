@@ -1,6 +1,11 @@
 """The learned dynamics of PDDM: a vectorized ensemble of MLPs, its normalizers and its fitting."""
 
-from pddm_torchrl.models.ensemble import EnsembleDynamics, EnsembleLinear, ensemble_mlp
+from pddm_torchrl.models.ensemble import (
+    EnsembleDynamics,
+    EnsembleLinear,
+    ensemble_mlp,
+    frozen_weights,
+)
 from pddm_torchrl.models.fit import SymmetryAugmentation, evaluate, fit, train_epoch
 from pddm_torchrl.models.normalizer import Normalizer
 
@@ -12,5 +17,6 @@ __all__ = [
     "ensemble_mlp",
     "evaluate",
     "fit",
+    "frozen_weights",
     "train_epoch",
 ]

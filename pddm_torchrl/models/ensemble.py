@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 
 import torch
 from tensordict import TensorDictBase
@@ -24,8 +26,11 @@ class EnsembleLinear(nn.Module):
     divides ``E``. Otherwise, in inference (no autograd, no autocast: the planner's float32
     rollouts), the rows are split into :func:`balanced_row_chunks` chunks, making the batch
     ``E * chunks`` a multiple of ``T`` (3 members on 2 threads: the model's forward from 54% to
-    67% of the fp32 GEMM peak, ``docs/results.md``). Training (the split costs 9-16% there) and
-    bfloat16 autocast (oneDNN threads its GEMMs otherwise) keep the single batched product.
+    67% of the fp32 GEMM peak, ``docs/results.md``). That product needs every member's weight
+    and bias repeated ``chunks`` times; inside :func:`frozen_weights` (which the planners enter
+    for each control step) the repeated copy is made once per layer and reused by every call.
+    Training (the split costs 9-16% there) and bfloat16 autocast (oneDNN threads its GEMMs
+    otherwise) keep the single batched product.
 
     Args:
         ensemble_size (int): the number of members ``E``.
@@ -61,14 +66,62 @@ class EnsembleLinear(nn.Module):
             chunks = balanced_row_chunks(ensemble_size, rows, intra_op_threads())
         if chunks == 1:
             return torch.baddbmm(self.bias, x.expand(ensemble_size, -1, -1), self.weight)
-        chunked = torch.matmul(x.unflatten(-2, (chunks, rows // chunks)), self.weight.unsqueeze(1))
-        return chunked.add_(self.bias.unsqueeze(1)).flatten(1, 2)
+        weight, bias = self._repeated_parameters(chunks)
+        chunked_x = x.expand(ensemble_size, -1, -1).reshape(weight.shape[0], -1, x.shape[-1])
+        return torch.baddbmm(bias, chunked_x, weight).view(ensemble_size, rows, -1)
+
+    def _repeated_parameters(self, chunks: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weight ``[E * chunks, K, H]`` and bias ``[E * chunks, 1, H]``, member ``e`` at rows
+        ``e * chunks`` to ``(e + 1) * chunks - 1``: read from the :func:`frozen_weights` cache
+        when one is open (eager mode only), else copied."""
+        cache = None if torch.compiler.is_compiling() else _FROZEN_WEIGHT_CACHE.get()
+        if cache is not None and (self, chunks) in cache:
+            return cache[self, chunks]
+        repeated = tuple(
+            parameter.unsqueeze(1).expand(-1, chunks, -1, -1).flatten(0, 1)
+            for parameter in (self.weight, self.bias)
+        )
+        if cache is not None:
+            cache[self, chunks] = repeated
+        return repeated
 
     def extra_repr(self) -> str:
         ensemble_size, in_features, out_features = self.weight.shape
         return (
             f"ensemble_size={ensemble_size}, in_features={in_features}, out_features={out_features}"
         )
+
+
+_FROZEN_WEIGHT_CACHE: ContextVar[dict | None] = ContextVar("frozen_weight_cache", default=None)
+
+
+@contextmanager
+def frozen_weights() -> Iterator[None]:
+    """A block in which the weights of every :class:`EnsembleLinear` are promised not to change.
+
+    Within it, the inference products reuse the per-layer weight layouts they build (the
+    repeated weights of the row split) instead of copying them on every call: one control step
+    of a planner calls the model ``H`` times (``iterations * H`` for CEM) with the same weights.
+    Leaving the block drops the cache, so weights updated between blocks (by ``fit``,
+    ``load_state_dict`` or a collector's weight sync, in this process or another) are always
+    read afresh. Outside the block nothing is cached. Blocks may nest; the innermost one's
+    cache is used. Inside ``torch.compile`` the cache is not consulted.
+
+    Examples:
+        >>> import torch
+        >>> model = EnsembleDynamics(observation_dim=4, action_dim=2, hidden_sizes=(32, 32))
+        >>> with torch.no_grad(), frozen_weights():
+        ...     state = torch.zeros(3, 128, 4)
+        ...     for _ in range(7):
+        ...         state = model.predict(state, torch.zeros(128, 2))
+        >>> state.shape
+        torch.Size([3, 128, 4])
+    """
+    token = _FROZEN_WEIGHT_CACHE.set({})
+    try:
+        yield
+    finally:
+        _FROZEN_WEIGHT_CACHE.reset(token)
 
 
 @torch.compiler.assume_constant_result

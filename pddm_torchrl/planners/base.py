@@ -20,6 +20,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
 
+from pddm_torchrl.models.ensemble import frozen_weights
+
 
 def _next(key: NestedKey) -> NestedKey:
     return unravel_key(("next", key))
@@ -84,7 +86,9 @@ class PlannerBase(TensorDictModuleBase):
     step and every later step of the sequence score ``terminal_reward`` instead of the
     predicted reward, as in the paper's code (a fixed cost of 500 a step). Sequences whose
     return is not finite (the model produced NaN or inf) get the worst score, so the output is
-    always finite and inside the action spec.
+    always finite and inside the action spec. The world model's weights are taken as fixed for
+    the duration of a call (:func:`~pddm_torchrl.models.frozen_weights`, which lets
+    :class:`~pddm_torchrl.models.EnsembleLinear` build its inference weight layout once a call).
 
     Randomness: the noise of a call is drawn once, from ``generator`` (or the global RNG), and
     shared by all environments of the batch. An environment's plan thus does not depend on the
@@ -347,7 +351,8 @@ class PlannerBase(TensorDictModuleBase):
         if is_init is None:
             is_init = torch.zeros((*batch_shape, 1), dtype=torch.bool, device=observation.device)
         noise = self.sample_noise()
-        action, plan = self._plan_step_fn()(observation, previous_plan, is_init, noise)
+        with frozen_weights():
+            action, plan = self._plan_step_fn()(observation, previous_plan, is_init, noise)
         tensordict.set(self.action_key, action)
         tensordict.set(_next(self.plan_key), plan)
         return tensordict
