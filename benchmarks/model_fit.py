@@ -7,9 +7,9 @@ At the baoding sizes (observation 40, action 24, hidden 2 x 500) it measures, in
   PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer),
   and under bfloat16 autocast (``fit(compute_dtype=torch.bfloat16)``);
 - the forward throughput of :meth:`EnsembleDynamics.predict` at the planner's shape (each
-  member rolls 700 candidates from its own state), as a share of the fp32 GEMM peak (a 2048^3
-  matmul) timed in the same rounds, against the plain loop, and under bfloat16 autocast against
-  the bf16 GEMM peak.
+  member rolls 700 candidates from its own state through 7 chained steps, as one planner call
+  does), as a share of the fp32 GEMM peak (a 2048^3 matmul) timed in the same rounds, against
+  the plain loop, and under bfloat16 autocast against the bf16 GEMM peak.
 
 Training FLOPs are counted as 3x the forward FLOPs (forward, input and weight gradients).
 
@@ -28,9 +28,10 @@ import torch
 from torch import nn
 
 from pddm_torchrl.memory import retain_freed_memory
-from pddm_torchrl.models import EnsembleDynamics, train_epoch
+from pddm_torchrl.models import EnsembleDynamics, frozen_weights, train_epoch
 
 OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
+HORIZON = 7  # chained model steps a forward timing covers (the planner's H, Table 1)
 
 
 def flops_per_row(observation_dim: int, action_dim: int, hidden: tuple[int, ...]) -> int:
@@ -111,25 +112,36 @@ def looped_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: 
 
 
 def forward_variants(model: EnsembleDynamics, candidates: int) -> dict[str, Callable]:
-    """The planner's call (each member rolls ``candidates`` from its own state), vectorized,
-    looped over plain members, and vectorized under bf16 autocast."""
+    """The planner's rollout (each member advances ``candidates`` from its own state for
+    ``HORIZON`` chained steps, inside :func:`frozen_weights` as the planners call it),
+    vectorized, looped over plain members, and vectorized under bf16 autocast."""
     members = plain_members(model.ensemble_size)
     observation = torch.randn(model.ensemble_size, candidates, OBSERVATION_DIM)
-    action = torch.rand(candidates, ACTION_DIM) * 2 - 1
+    actions = torch.rand(HORIZON, candidates, ACTION_DIM) * 2 - 1
 
-    def looped():
+    def looped_step(state, action):
         return torch.stack(
             [
                 obs + model.delta_normalizer.unnormalize(member(plain_inputs(model, obs, action)))
-                for member, obs in zip(members, observation, strict=True)
+                for member, obs in zip(members, state, strict=True)
             ]
         )
 
-    def bf16():
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            return model.predict(observation, action)
+    def rollout(step, dtype=None):
+        def run():
+            state = observation
+            with frozen_weights(), torch.autocast("cpu", dtype, enabled=dtype is not None):
+                for action in actions:
+                    state = step(state, action)
+            return state
 
-    return {"ensemble": lambda: model.predict(observation, action), "loop": looped, "bf16": bf16}
+        return run
+
+    return {
+        "ensemble": rollout(model.predict),
+        "loop": rollout(looped_step),
+        "bf16": rollout(model.predict, torch.bfloat16),
+    }
 
 
 def gemm(dtype: torch.dtype, size: int = 2048) -> tuple[Callable, int]:
@@ -170,7 +182,7 @@ def main() -> None:
     for size, model in models.items():
         for name, function in forward_variants(model, candidates).items():
             functions[f"{name} E={size}"] = function
-            flops[f"{name} E={size}"] = size * candidates * row_flops
+            flops[f"{name} E={size}"] = HORIZON * size * candidates * row_flops
     with torch.no_grad():
         seconds = fastest(functions, repeats=10 if args.quick else 50)
     speed = {name: flops[name] / seconds[name] / 1e9 for name in functions}
@@ -190,7 +202,8 @@ def main() -> None:
         f"action {ACTION_DIM}, hidden {HIDDEN}, fastest of the interleaved repeats"
     )
     print(
-        f"\nForward, {candidates} candidates a member (fp32 GEMM peak {peak32:.0f} GFLOP/s, "
+        f"\nForward, {candidates} candidates a member, {HORIZON} chained steps (fp32 GEMM peak "
+        f"{peak32:.0f} GFLOP/s, "
         f"bf16 {peak16:.0f}, same rounds):"
     )
     print(
