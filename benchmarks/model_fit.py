@@ -2,7 +2,7 @@
 
 At the baoding sizes (observation 40, action 24, hidden 2 x 500) it measures, in one run:
 
-- one training epoch over 100k transitions (batch 500 per member, Adam) for E = 1, 3, 5
+- one training epoch over 100k transitions (batch 500 per member, fused Adam) for E = 1, 3, 5
   members with :func:`pddm_torchrl.models.train_epoch`, as a ratio to E = 1 and to a plain
   PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer),
   and under bfloat16 autocast (``fit(compute_dtype=torch.bfloat16)``);
@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from pddm_torchrl.memory import retain_freed_memory
-from pddm_torchrl.models import EnsembleDynamics, frozen_weights, train_epoch
+from pddm_torchrl.models import EnsembleDynamics, frozen_weights, make_optimizer, train_epoch
 
 OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
 HORIZON = 7  # chained model steps a forward timing covers (the planner's H, Table 1)
@@ -85,14 +85,14 @@ def plain_inputs(model: EnsembleDynamics, observation, action) -> torch.Tensor:
 
 
 def ensemble_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int, dtype=None):
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    optimizer = make_optimizer(model)
     return lambda: train_epoch(model, optimizer, rows, batch_size, compute_dtype=dtype)
 
 
 def looped_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: int):
     """The plain baseline's epoch: the same minibatch scheme, a Python loop over members."""
     members = plain_members(model.ensemble_size)
-    optimizer = torch.optim.Adam(members.parameters(), lr=1e-3)
+    optimizer = make_optimizer(members)
     observation, action, next_observation = rows
 
     def epoch():
@@ -218,7 +218,7 @@ def main() -> None:
             f"{ensemble / loop:.2f} | {bf16:.0f} | {bf16 / peak16:.0%} |"
         )
     print(
-        f"\nFit, one epoch over {args.rows} transitions, batch 500 a member, Adam "
+        f"\nFit, one epoch over {args.rows} transitions, batch 500 a member, fused Adam "
         f"(fp32 GEMM peak {fit_peak:.0f} GFLOP/s, same rounds):"
     )
     print(

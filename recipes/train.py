@@ -40,7 +40,7 @@ from pddm_torchrl.loop import (
     write_metrics_csv,
 )
 from pddm_torchrl.memory import retain_freed_memory
-from pddm_torchrl.models import fit
+from pddm_torchrl.models import fit, make_optimizer
 
 
 def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> None:
         cfg.collector.env_batch,
     )
     reward, model, planner = make_agent(cfg, task, options)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.model.lr)
+    optimizer = make_optimizer(model, cfg.model.lr)
     augment = make_augmentation(cfg.model.augment)
     fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
     dataset = make_buffer(capacity=cfg.buffer_size)

@@ -6,7 +6,13 @@ from pddm_torchrl.models.ensemble import (
     ensemble_mlp,
     frozen_weights,
 )
-from pddm_torchrl.models.fit import SymmetryAugmentation, evaluate, fit, train_epoch
+from pddm_torchrl.models.fit import (
+    SymmetryAugmentation,
+    evaluate,
+    fit,
+    make_optimizer,
+    train_epoch,
+)
 from pddm_torchrl.models.normalizer import Normalizer
 
 __all__ = [
@@ -18,5 +24,6 @@ __all__ = [
     "evaluate",
     "fit",
     "frozen_weights",
+    "make_optimizer",
     "train_epoch",
 ]

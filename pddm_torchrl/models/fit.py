@@ -7,6 +7,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
+from torch import nn
 from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
@@ -54,6 +55,19 @@ class SymmetryAugmentation:
         return torch.cat([rows, mirrored], dim=0)
 
 
+def make_optimizer(module: nn.Module, lr: float = 1e-3) -> torch.optim.Adam:
+    """Adam over ``module``'s parameters (paper, appendix: learning rate ``1e-3``), with
+    PyTorch's fused kernel: one pass over each parameter per step instead of one per update
+    term (one E = 3 epoch 7-10% faster here, ``docs/results.md``).
+
+    Examples:
+        >>> model = EnsembleDynamics(observation_dim=4, action_dim=2, hidden_sizes=(32, 32))
+        >>> make_optimizer(model).defaults["fused"]
+        True
+    """
+    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)
+
+
 def fit(
     model: EnsembleDynamics,
     data: ReplayBuffer | TensorDictBase,
@@ -86,8 +100,8 @@ def fit(
         data (ReplayBuffer or TensorDictBase): the transitions, any batch shape.
         epochs (int): passes over the training rows (Table 1 of the paper: 40).
         batch_size (int): rows per member per gradient step. Defaults to 500.
-        lr (float): Adam learning rate of the optimizer built when ``optimizer`` is ``None``.
-            Defaults to ``1e-3``.
+        lr (float): learning rate of the optimizer built when ``optimizer`` is ``None``
+            (:func:`make_optimizer`). Defaults to ``1e-3``.
 
     Keyword Args:
         warm_start (bool): keep the current weights instead of drawing new ones (the paper's
@@ -135,7 +149,7 @@ def fit(
     if update_normalizers:
         model.update_normalizers_(*train)
     if optimizer is None:
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        optimizer = make_optimizer(model, lr)
     if not warm_start:
         model.reset_parameters()
         optimizer.state.clear()
