@@ -47,7 +47,9 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
     """The run directory, its config and whether it resumes a checkpointed run.
 
     ``resume=true`` picks the newest run of the task under ``runs_root``; a path picks that
-    run. A resumed run keeps its saved config, except ``iterations`` (a run can be extended).
+    run. A resumed run keeps its saved config (the other settings of the command line are
+    ignored), except ``iterations`` (a run can be extended) and the process setting
+    ``retain_freed_memory``.
     """
     if cfg.resume is False:
         return pathlib.Path(cfg.run_dir), cfg, False
@@ -61,6 +63,7 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
             f"not {cfg.task.name!r}."
         )
     saved.iterations = cfg.iterations
+    saved.retain_freed_memory = cfg.retain_freed_memory
     return run_dir, saved, True
 
 
@@ -68,10 +71,10 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
 def main(cfg: DictConfig) -> None:
     configuration.require_task(cfg)
     configuration.apply_profile(cfg, HydraConfig.get().overrides.task)
+    run_dir, cfg, resuming = resolve_run(cfg)
     configuration.validate(cfg)
     if cfg.retain_freed_memory:
         retain_freed_memory()
-    run_dir, cfg, resuming = resolve_run(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)

@@ -86,7 +86,8 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     done = state["iteration"]
     assert 2 <= done < 50
 
-    train(*overrides, f"iterations={done + 2}", "resume=true")
+    # Only the task and the new length: the run's saved config (tiny profile, T 8) is used.
+    train("+task=valve", f"runs_root={tmp_path}", f"iterations={done + 2}", "resume=true")
     rows = read_metrics(run_dir)
     assert [int(row["iteration"]) for row in rows] == list(range(1, done + 3))
     steps = [int(row["env_steps"]) for row in rows]
