@@ -13,6 +13,7 @@ from torchrl.envs import CatTensors, Compose, DMControlEnv, DoubleToFloat, Trans
 from pddm_torchrl.models import (
     EnsembleDynamics,
     EnsembleLinear,
+    EnsembleMLP,
     Normalizer,
     SymmetryAugmentation,
     fit,
@@ -261,6 +262,36 @@ def test_frozen_weights_builds_the_row_split_layout_once_a_block():
     torch.testing.assert_close(inside, first)
     torch.testing.assert_close(after, expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(next_block, expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("ensemble_size", [1, 2, 3])
+@pytest.mark.parametrize("shared_input", [False, True])
+def test_inference_with_folded_biases_equals_the_plain_forward(ensemble_size, shared_input):
+    """Without autograd a ReLU MLP folds its biases forward (3 members on 2 threads also split
+    the rows); the output is the plain forward's, in and out of a frozen_weights block, and a
+    bias changed between blocks is seen by the next one."""
+    mlp = EnsembleMLP(ensemble_size, D + A, (32, 32), D)
+    x = torch.randn(1 if shared_input else ensemble_size, 2 * MIN_CHUNK_ROWS, D + A)
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            folded = mlp(x)
+            with frozen_weights():
+                mlp(x)
+                in_block = mlp(x)
+            mlp[2].bias.add_(0.5)
+            with frozen_weights():
+                changed = mlp(x)
+    finally:
+        torch.set_num_threads(1)
+    changed_plain = mlp(x)  # autograd on: the plain forward
+    with torch.no_grad():
+        mlp[2].bias.sub_(0.5)
+    plain = mlp(x)
+    for output, expected in ((folded, plain), (in_block, plain), (changed, changed_plain)):
+        assert output.shape == (ensemble_size, 2 * MIN_CHUNK_ROWS, D)
+        torch.testing.assert_close(output, expected.detach(), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(changed, folded)
 
 
 def test_members_get_independent_gradients():

@@ -3,7 +3,7 @@
 from pddm_torchrl.models.ensemble import (
     EnsembleDynamics,
     EnsembleLinear,
-    ensemble_mlp,
+    EnsembleMLP,
     frozen_weights,
 )
 from pddm_torchrl.models.fit import (
@@ -18,9 +18,9 @@ from pddm_torchrl.models.normalizer import Normalizer
 __all__ = [
     "EnsembleDynamics",
     "EnsembleLinear",
+    "EnsembleMLP",
     "Normalizer",
     "SymmetryAugmentation",
-    "ensemble_mlp",
     "evaluate",
     "fit",
     "frozen_weights",

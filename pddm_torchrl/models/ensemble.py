@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from contextvars import ContextVar
+from typing import TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -14,6 +15,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from pddm_torchrl.models.normalizer import Normalizer
+
+T = TypeVar("T")
 
 
 class EnsembleLinear(nn.Module):
@@ -29,8 +32,9 @@ class EnsembleLinear(nn.Module):
     67% of the fp32 GEMM peak, ``docs/results.md``). That product needs every member's weight
     and bias repeated ``chunks`` times; inside :func:`frozen_weights` (which the planners enter
     for each control step) the repeated copy is made once per layer and reused by every call.
-    Training (the split costs 9-16% there) and bfloat16 autocast (oneDNN threads its GEMMs
-    otherwise) keep the single batched product.
+    Training (where the split gains nothing) and bfloat16 autocast (oneDNN threads its GEMMs
+    otherwise) keep the single batched product. :meth:`product` is the same without the bias
+    (for :class:`EnsembleMLP`'s folded biases).
 
     Args:
         ensemble_size (int): the number of members ``E``.
@@ -60,30 +64,32 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Shape ``[E, N, K]`` (or ``[1, N, K]``, shared by all members) to ``[E, N, H]``."""
+        return self._batched_product(x, with_bias=True)
+
+    def product(self, x: torch.Tensor) -> torch.Tensor:
+        """``x[e] @ weight[e]`` without the bias: shape ``[E or 1, N, K]`` to ``[E, N, H]``."""
+        return self._batched_product(x, with_bias=False)
+
+    def _batched_product(self, x: torch.Tensor, with_bias: bool) -> torch.Tensor:
         ensemble_size, rows = self.weight.shape[0], x.shape[-2]
         chunks = 1
         if not (torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type)):
             chunks = balanced_row_chunks(ensemble_size, rows, intra_op_threads())
         if chunks == 1:
-            return torch.baddbmm(self.bias, x.expand(ensemble_size, -1, -1), self.weight)
-        weight, bias = self._repeated_parameters(chunks)
-        chunked_x = x.expand(ensemble_size, -1, -1).reshape(weight.shape[0], -1, x.shape[-1])
-        return torch.baddbmm(bias, chunked_x, weight).view(ensemble_size, rows, -1)
+            weight, bias = self.weight, self.bias
+        else:
+            weight, bias = frozen_or_built((self, chunks), lambda: self._repeated(chunks))
+        x = x.expand(ensemble_size, -1, -1).reshape(weight.shape[0], rows // chunks, x.shape[-1])
+        output = torch.baddbmm(bias, x, weight) if with_bias else torch.bmm(x, weight)
+        return output.view(ensemble_size, rows, weight.shape[-1])
 
-    def _repeated_parameters(self, chunks: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _repeated(self, chunks: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Weight ``[E * chunks, K, H]`` and bias ``[E * chunks, 1, H]``, member ``e`` at rows
-        ``e * chunks`` to ``(e + 1) * chunks - 1``: read from the :func:`frozen_weights` cache
-        when one is open (eager mode only), else copied."""
-        cache = None if torch.compiler.is_compiling() else _FROZEN_WEIGHT_CACHE.get()
-        if cache is not None and (self, chunks) in cache:
-            return cache[self, chunks]
-        repeated = tuple(
+        ``e * chunks`` to ``(e + 1) * chunks - 1``."""
+        return tuple(
             parameter.unsqueeze(1).expand(-1, chunks, -1, -1).flatten(0, 1)
             for parameter in (self.weight, self.bias)
         )
-        if cache is not None:
-            cache[self, chunks] = repeated
-        return repeated
 
     def extra_repr(self) -> str:
         ensemble_size, in_features, out_features = self.weight.shape
@@ -124,6 +130,17 @@ def frozen_weights() -> Iterator[None]:
         _FROZEN_WEIGHT_CACHE.reset(token)
 
 
+def frozen_or_built(key: object, build: Callable[[], T]) -> T:
+    """``build()``, kept under ``key`` for the rest of the innermost open
+    :func:`frozen_weights` block (built every time outside one, and inside ``torch.compile``)."""
+    cache = None if torch.compiler.is_compiling() else _FROZEN_WEIGHT_CACHE.get()
+    if cache is None:
+        return build()
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
+
+
 @torch.compiler.assume_constant_result
 def intra_op_threads() -> int:
     """``torch.get_num_threads()``, read as a constant by ``torch.compile`` (no graph break)."""
@@ -154,25 +171,74 @@ def balanced_row_chunks(ensemble_size: int, rows: int, threads: int) -> int:
     return chunks
 
 
-def ensemble_mlp(
-    ensemble_size: int,
-    in_features: int,
-    hidden_sizes: Sequence[int],
-    out_features: int,
-    activation: type[nn.Module] = nn.ReLU,
-) -> nn.Sequential:
+class EnsembleMLP(nn.Sequential):
     """An ensemble of MLPs: :class:`EnsembleLinear` layers with ``activation`` between them.
 
     Maps ``[E, N, in_features]`` to ``[E, N, out_features]``; no activation after the last layer.
     ``nn.ReLU`` runs in place on the layer output (which the backward pass does not need): this
     saves a memory pass and an allocation per hidden layer in the planner's hot loop.
+
+    With ReLU, in float32 inference (no autograd, no autocast) the biases are folded forward
+    instead of being added: since ``relu(z + b) = max(z, -b) + b``, the hidden layer ``k``
+    keeps ``h_k = max(h_{k-1} @ W_k, -c_k)`` and the output is ``h_L @ W_L + c_L``, with
+    ``c_1 = b_1`` and ``c_k = b_k + c_{k-1} @ W_k``. Each layer is then one plain batched
+    product and one clamp, without the pass that writes the bias into the output before the
+    product adds to it. The ``c_k`` are computed once a :func:`frozen_weights` block (tiny
+    products). The result equals the plain forward up to float rounding.
+
+    Args:
+        ensemble_size (int): the number of members ``E``.
+        in_features (int): input width.
+        hidden_sizes (sequence of int): hidden widths.
+        out_features (int): output width.
+        activation (type of nn.Module): hidden nonlinearity. Defaults to ``nn.ReLU``.
+
+    Examples:
+        >>> import torch
+        >>> mlp = EnsembleMLP(3, 4, (32, 32), 2)
+        >>> x = torch.randn(3, 10, 4)
+        >>> with torch.no_grad():
+        ...     folded = mlp(x)
+        >>> torch.allclose(folded, mlp(x), atol=1e-5)
+        True
     """
-    widths = [in_features, *hidden_sizes, out_features]
-    layers: list[nn.Module] = []
-    for width_in, width_out in zip(widths[:-1], widths[1:], strict=True):
-        hidden_activation = nn.ReLU(inplace=True) if activation is nn.ReLU else activation()
-        layers += [EnsembleLinear(ensemble_size, width_in, width_out), hidden_activation]
-    return nn.Sequential(*layers[:-1])
+
+    def __init__(
+        self,
+        ensemble_size: int,
+        in_features: int,
+        hidden_sizes: Sequence[int],
+        out_features: int,
+        activation: type[nn.Module] = nn.ReLU,
+    ):
+        widths = [in_features, *hidden_sizes, out_features]
+        layers: list[nn.Module] = []
+        for width_in, width_out in zip(widths[:-1], widths[1:], strict=True):
+            hidden_activation = nn.ReLU(inplace=True) if activation is nn.ReLU else activation()
+            layers += [EnsembleLinear(ensemble_size, width_in, width_out), hidden_activation]
+        super().__init__(*layers[:-1])
+        self.folds_biases = activation is nn.ReLU
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Shape ``[E or 1, N, in_features]`` to ``[E, N, out_features]``."""
+        if not self.folds_biases or torch.is_grad_enabled():
+            return super().forward(x)
+        if torch.is_autocast_enabled(x.device.type):
+            return super().forward(x)
+        *hidden, last = list(self)[::2]
+        negated, output_bias = frozen_or_built((self, "folded biases"), self._folded_biases)
+        for layer, floor in zip(hidden, negated, strict=True):
+            x = layer.product(x).clamp_min_(floor)
+        return last.product(x).add_(output_bias)
+
+    def _folded_biases(self) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """``-c_k`` of the hidden layers and ``c_L`` of the output layer, where ``c_1 = b_1``
+        and ``c_k = b_k + c_{k-1} @ W_k``: each ``[E, 1, width_k]``."""
+        first, *others = list(self)[::2]
+        folded = [first.bias]
+        for layer in others:
+            folded.append(torch.baddbmm(layer.bias, folded[-1], layer.weight))
+        return [bias.neg() for bias in folded[:-1]], folded[-1]
 
 
 def _positive_int(name: str, value: int) -> int:
@@ -263,7 +329,7 @@ class EnsembleDynamics(TensorDictModuleBase):
         self.action_normalizer = Normalizer(action_dim)
         self.delta_normalizer = Normalizer(observation_dim)
         outputs_per_dim = 2 if learn_variance else 1
-        self.network = ensemble_mlp(
+        self.network = EnsembleMLP(
             ensemble_size,
             observation_dim + action_dim,
             hidden_sizes,
