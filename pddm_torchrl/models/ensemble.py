@@ -105,10 +105,10 @@ _FROZEN_WEIGHT_CACHE: ContextVar[dict | None] = ContextVar("frozen_weight_cache"
 def frozen_weights() -> Iterator[None]:
     """A block in which the weights of every :class:`EnsembleLinear` are promised not to change.
 
-    Within it, the inference products reuse the per-layer weight layouts they build (the
-    repeated weights of the row split) instead of copying them on every call: one control step
-    of a planner calls the model ``H`` times (``iterations * H`` for CEM) with the same weights.
-    Leaving the block drops the cache, so weights updated between blocks (by ``fit``,
+    Within it, the inference products reuse what they derive from the weights (the row split's
+    repeated weights, :class:`EnsembleMLP`'s folded biases) instead of rebuilding it on every
+    call: one control step of a planner calls the model ``H`` times (``iterations * H`` for
+    CEM) with the same weights. Leaving the block drops the cache, so weights updated between blocks (by ``fit``,
     ``load_state_dict`` or a collector's weight sync, in this process or another) are always
     read afresh. Outside the block nothing is cached. Blocks may nest; the innermost one's
     cache is used. Inside ``torch.compile`` the cache is not consulted.
@@ -221,9 +221,8 @@ class EnsembleMLP(nn.Sequential):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Shape ``[E or 1, N, in_features]`` to ``[E, N, out_features]``."""
-        if not self.folds_biases or torch.is_grad_enabled():
-            return super().forward(x)
-        if torch.is_autocast_enabled(x.device.type):
+        plain = torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type)
+        if plain or not self.folds_biases:
             return super().forward(x)
         *hidden, last = list(self)[::2]
         negated, output_bias = frozen_or_built((self, "folded biases"), self._folded_biases)
