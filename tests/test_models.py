@@ -222,43 +222,59 @@ def test_vectorized_equals_looped():
         torch.testing.assert_close(vectorized[member], expected, atol=1e-5, rtol=1e-5)
 
 
+def per_member_mlp(mlp: EnsembleMLP, x: torch.Tensor) -> torch.Tensor:
+    """Each member of ``mlp`` on its rows (``x[0]`` if shared), one plain product a layer."""
+    outputs = []
+    for member in range(mlp.ensemble_size):
+        h = x[0 if x.shape[0] == 1 else member]
+        for module in mlp:
+            is_linear = isinstance(module, EnsembleLinear)
+            h = h @ module.weight[member] + module.bias[member] if is_linear else h.relu()
+        outputs.append(h)
+    return torch.stack(outputs)
+
+
 @pytest.mark.parametrize("shared_input", [False, True])
-def test_row_chunked_product_equals_per_member_product(shared_input):
-    """In inference, 3 members on 2 threads split the rows in 2 chunks; the output is the same."""
-    layer = EnsembleLinear(3, D, 7)
-    x = torch.randn(1 if shared_input else 3, 2 * MIN_CHUNK_ROWS, D)
-    expected = torch.stack(
-        [x[0 if shared_input else e] @ layer.weight[e] + layer.bias[e] for e in range(3)]
-    )
+def test_row_split_equals_the_per_member_products(shared_input):
+    """3 members on 2 threads split the rows in 2 chunks, in inference (folded biases) and in
+    training; outputs and gradients are those of the members computed one by one."""
+    mlp = EnsembleMLP(3, D + A, (16, 16), D)
+    x = torch.randn(1 if shared_input else 3, 2 * MIN_CHUNK_ROWS, D + A)
+    expected = per_member_mlp(mlp, x)
+    expected.square().sum().backward()
+    expected_grads = [parameter.grad.clone() for parameter in mlp.parameters()]
+    mlp.zero_grad()
     torch.set_num_threads(2)
     try:
         assert balanced_row_chunks(3, x.shape[1], torch.get_num_threads()) == 2
         with torch.no_grad():
-            chunked = layer(x)
-        trained = layer(x)  # with autograd: one batched product
+            inferred = mlp(x)
+        trained = mlp(x)
+        trained.square().sum().backward()
     finally:
         torch.set_num_threads(1)
-    torch.testing.assert_close(chunked, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(inferred, expected.detach(), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(trained, expected, atol=1e-5, rtol=1e-5)
-    assert trained.requires_grad
+    for parameter, grad in zip(mlp.parameters(), expected_grads, strict=True):
+        torch.testing.assert_close(parameter.grad, grad, atol=1e-4, rtol=1e-4)
 
 
 def test_frozen_weights_builds_the_row_split_layout_once_a_block():
-    layer = EnsembleLinear(3, D, 7)
+    mlp = EnsembleMLP(3, D, (7,), 4)
     x = torch.randn(3, 2 * MIN_CHUNK_ROWS, D)
     torch.set_num_threads(2)
     try:
         with torch.no_grad():
             with frozen_weights():
-                first = layer(x)
-                layer.weight.add_(1.0)  # breaks the block's promise: the cached layout is used
-                inside = layer(x)
-            after = layer(x)
+                first = mlp(x)
+                mlp[0].weight.add_(1.0)  # breaks the block's promise: the cached layout is used
+                inside = mlp(x)
+            after = mlp(x)
             with frozen_weights():
-                next_block = layer(x)
+                next_block = mlp(x)
     finally:
         torch.set_num_threads(1)
-    expected = torch.stack([x[e] @ layer.weight[e] + layer.bias[e] for e in range(3)])
+    expected = per_member_mlp(mlp, x).detach()
     torch.testing.assert_close(inside, first)
     torch.testing.assert_close(after, expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(next_block, expected, atol=1e-5, rtol=1e-5)

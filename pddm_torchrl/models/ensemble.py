@@ -23,18 +23,8 @@ class EnsembleLinear(nn.Module):
     """``E`` independent affine layers applied as one batched matrix product.
 
     Member ``e`` computes ``x[e] @ weight[e] + bias[e]``, which is ``nn.Linear`` with weight
-    ``weight[e].T`` and bias ``bias[e, 0]``. All members run in one batched matrix product, in
-    the forward and in the backward pass. PyTorch's CPU batched GEMM shares the batch out among
-    the threads, so ``E > 1`` members on ``T`` threads keep them all busy only when ``T``
-    divides ``E``. Otherwise, in inference (no autograd, no autocast: the planner's float32
-    rollouts), the rows are split into :func:`balanced_row_chunks` chunks, making the batch
-    ``E * chunks`` a multiple of ``T`` (3 members on 2 threads: the model's forward from 54% to
-    67% of the fp32 GEMM peak, ``docs/results.md``). That product needs every member's weight
-    and bias repeated ``chunks`` times; inside :func:`frozen_weights` (which the planners enter
-    for each control step) the repeated copy is made once per layer and reused by every call.
-    Training (where the split gains nothing) and bfloat16 autocast (oneDNN threads its GEMMs
-    otherwise) keep the single batched product. :meth:`product` is the same without the bias
-    (for :class:`EnsembleMLP`'s folded biases).
+    ``weight[e].T`` and bias ``bias[e, 0]``. All members run in one ``torch.baddbmm``, in the
+    forward and in the backward pass (:class:`EnsembleMLP` may also split the rows, see there).
 
     Args:
         ensemble_size (int): the number of members ``E``.
@@ -64,32 +54,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Shape ``[E, N, K]`` (or ``[1, N, K]``, shared by all members) to ``[E, N, H]``."""
-        return self._batched_product(x, with_bias=True)
-
-    def product(self, x: torch.Tensor) -> torch.Tensor:
-        """``x[e] @ weight[e]`` without the bias: shape ``[E or 1, N, K]`` to ``[E, N, H]``."""
-        return self._batched_product(x, with_bias=False)
-
-    def _batched_product(self, x: torch.Tensor, with_bias: bool) -> torch.Tensor:
-        ensemble_size, rows = self.weight.shape[0], x.shape[-2]
-        chunks = 1
-        if not (torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type)):
-            chunks = balanced_row_chunks(ensemble_size, rows, intra_op_threads())
-        if chunks == 1:
-            weight, bias = self.weight, self.bias
-        else:
-            weight, bias = frozen_or_built((self, chunks), lambda: self._repeated(chunks))
-        x = x.expand(ensemble_size, -1, -1).reshape(weight.shape[0], rows // chunks, x.shape[-1])
-        output = torch.baddbmm(bias, x, weight) if with_bias else torch.bmm(x, weight)
-        return output.view(ensemble_size, rows, weight.shape[-1])
-
-    def _repeated(self, chunks: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Weight ``[E * chunks, K, H]`` and bias ``[E * chunks, 1, H]``, member ``e`` at rows
-        ``e * chunks`` to ``(e + 1) * chunks - 1``."""
-        return tuple(
-            parameter.unsqueeze(1).expand(-1, chunks, -1, -1).flatten(0, 1)
-            for parameter in (self.weight, self.bias)
-        )
+        return torch.baddbmm(self.bias, x.expand(self.weight.shape[0], -1, -1), self.weight)
 
     def extra_repr(self) -> str:
         ensemble_size, in_features, out_features = self.weight.shape
@@ -105,13 +70,13 @@ _FROZEN_WEIGHT_CACHE: ContextVar[dict | None] = ContextVar("frozen_weight_cache"
 def frozen_weights() -> Iterator[None]:
     """A block in which the weights of every :class:`EnsembleLinear` are promised not to change.
 
-    Within it, the inference products reuse what they derive from the weights (the row split's
-    repeated weights, :class:`EnsembleMLP`'s folded biases) instead of rebuilding it on every
+    Within it, :class:`EnsembleMLP`'s inference forward reuses what it derives from the weights
+    (the row split's repeated weights, the folded biases) instead of rebuilding it on every
     call: one control step of a planner calls the model ``H`` times (``iterations * H`` for
-    CEM) with the same weights. Leaving the block drops the cache, so weights updated between blocks (by ``fit``,
-    ``load_state_dict`` or a collector's weight sync, in this process or another) are always
-    read afresh. Outside the block nothing is cached. Blocks may nest; the innermost one's
-    cache is used. Inside ``torch.compile`` the cache is not consulted.
+    CEM) with the same weights. Leaving the block drops the cache, so weights updated between
+    blocks (by ``fit``, ``load_state_dict`` or a collector's weight sync, in this process or
+    another) are always read afresh. Outside the block, with autograd on and inside
+    ``torch.compile`` nothing is cached. Blocks may nest; the innermost one's cache is used.
 
     Examples:
         >>> import torch
@@ -128,17 +93,6 @@ def frozen_weights() -> Iterator[None]:
         yield
     finally:
         _FROZEN_WEIGHT_CACHE.reset(token)
-
-
-def frozen_or_built(key: object, build: Callable[[], T]) -> T:
-    """``build()``, kept under ``key`` for the rest of the innermost open
-    :func:`frozen_weights` block (built every time outside one, and inside ``torch.compile``)."""
-    cache = None if torch.compiler.is_compiling() else _FROZEN_WEIGHT_CACHE.get()
-    if cache is None:
-        return build()
-    if key not in cache:
-        cache[key] = build()
-    return cache[key]
 
 
 @torch.compiler.assume_constant_result
@@ -174,17 +128,28 @@ def balanced_row_chunks(ensemble_size: int, rows: int, threads: int) -> int:
 class EnsembleMLP(nn.Sequential):
     """An ensemble of MLPs: :class:`EnsembleLinear` layers with ``activation`` between them.
 
-    Maps ``[E, N, in_features]`` to ``[E, N, out_features]``; no activation after the last layer.
-    ``nn.ReLU`` runs in place on the layer output (which the backward pass does not need): this
-    saves a memory pass and an allocation per hidden layer in the planner's hot loop.
+    Maps ``[E, N, in_features]`` (or ``[1, N, in_features]``, shared by the members) to
+    ``[E, N, out_features]``; no activation after the last layer. ``nn.ReLU`` runs in place on
+    the layer output (which the backward pass does not need), saving a memory pass and an
+    allocation per hidden layer. Two speed-ups, both the same function up to float rounding:
 
-    With ReLU, in float32 inference (no autograd, no autocast) the biases are folded forward
-    instead of being added: since ``relu(z + b) = max(z, -b) + b``, the hidden layer ``k``
-    keeps ``h_k = max(h_{k-1} @ W_k, -c_k)`` and the output is ``h_L @ W_L + c_L``, with
-    ``c_1 = b_1`` and ``c_k = b_k + c_{k-1} @ W_k``. Each layer is then one plain batched
-    product and one clamp, without the pass that writes the bias into the output before the
-    product adds to it. The ``c_k`` are computed once a :func:`frozen_weights` block (tiny
-    products). The result equals the plain forward up to float rounding.
+    - **Row split.** PyTorch's CPU batched GEMM shares its batch out among the threads, so
+      ``E`` members on ``T`` threads keep them all busy only when ``T`` divides ``E``.
+      Otherwise the rows are split into :func:`balanced_row_chunks` chunks and every layer
+      runs on the batch ``E * chunks`` (each member's weight repeated ``chunks`` times), a
+      multiple of ``T``. Activations stay in that layout from the first layer to the last.
+      3 members on 2 threads: the forward from 54% to 67% of the fp32 GEMM peak, a training
+      epoch 12% faster (``docs/results.md``). Not under autocast: oneDNN threads its
+      reduced-precision GEMMs itself.
+    - **Folded biases** (ReLU, no autograd, no autocast: the planner's fp32 rollouts). Since
+      ``relu(z + b) = max(z, -b) + b``, hidden layer ``k`` keeps
+      ``h_k = max(h_{k-1} @ W_k, -c_k)`` and the output is ``h_L @ W_L + c_L``, with
+      ``c_1 = b_1`` and ``c_k = b_k + c_{k-1} @ W_k``: each layer is one plain batched product
+      and one clamp, without the pass that writes the bias into the output before the product
+      adds to it.
+
+    Without autograd, inside :func:`frozen_weights` the repeated weights and the folded biases
+    are built once a block.
 
     Args:
         ensemble_size (int): the number of members ``E``.
@@ -217,27 +182,79 @@ class EnsembleMLP(nn.Sequential):
             hidden_activation = nn.ReLU(inplace=True) if activation is nn.ReLU else activation()
             layers += [EnsembleLinear(ensemble_size, width_in, width_out), hidden_activation]
         super().__init__(*layers[:-1])
+        self.ensemble_size = ensemble_size
         self.folds_biases = activation is nn.ReLU
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Shape ``[E or 1, N, in_features]`` to ``[E, N, out_features]``."""
-        plain = torch.is_grad_enabled() or torch.is_autocast_enabled(x.device.type)
-        if plain or not self.folds_biases:
-            return super().forward(x)
-        *hidden, last = list(self)[::2]
-        negated, output_bias = frozen_or_built((self, "folded biases"), self._folded_biases)
-        for layer, floor in zip(hidden, negated, strict=True):
-            x = layer.product(x).clamp_min_(floor)
-        return last.product(x).add_(output_bias)
+        ensemble_size, rows = self.ensemble_size, x.shape[-2]
+        autocast = torch.is_autocast_enabled(x.device.type)
+        chunks = 1 if autocast else balanced_row_chunks(ensemble_size, rows, intra_op_threads())
+        x = x.expand(ensemble_size, -1, -1)
+        if chunks > 1:
+            x = x.reshape(ensemble_size * chunks, rows // chunks, x.shape[-1])
+        if self.folds_biases and not (autocast or torch.is_grad_enabled()):
+            x = self._folded_forward(x, chunks)
+        else:
+            x = self._plain_forward(x, chunks)
+        return x if chunks == 1 else x.view(ensemble_size, rows, x.shape[-1])
 
-    def _folded_biases(self) -> tuple[list[torch.Tensor], torch.Tensor]:
+    def _plain_forward(self, x: torch.Tensor, chunks: int) -> torch.Tensor:
+        for module in self:
+            if isinstance(module, EnsembleLinear):
+                weight, bias = self._parameters_for(module, chunks)
+                x = torch.baddbmm(bias, x, weight)
+            else:
+                x = module(x)
+        return x
+
+    def _folded_forward(self, x: torch.Tensor, chunks: int) -> torch.Tensor:
+        *hidden, last = list(self)[::2]
+        negated, output_bias = self._cached((self, chunks), lambda: self._folded_biases(chunks))
+        for layer, floor in zip(hidden, negated, strict=True):
+            x = torch.bmm(x, self._parameters_for(layer, chunks)[0]).clamp_min_(floor)
+        return torch.bmm(x, self._parameters_for(last, chunks)[0]).add_(output_bias)
+
+    def _parameters_for(
+        self, layer: EnsembleLinear, chunks: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layer's weight ``[E * chunks, K, H]`` and bias ``[E * chunks, 1, H]``, member
+        ``e`` at rows ``e * chunks`` to ``(e + 1) * chunks - 1``."""
+        if chunks == 1:
+            return layer.weight, layer.bias
+        return self._cached(
+            (layer, chunks), lambda: (_repeat(layer.weight, chunks), _repeat(layer.bias, chunks))
+        )
+
+    def _folded_biases(self, chunks: int) -> tuple[list[torch.Tensor], torch.Tensor]:
         """``-c_k`` of the hidden layers and ``c_L`` of the output layer, where ``c_1 = b_1``
-        and ``c_k = b_k + c_{k-1} @ W_k``: each ``[E, 1, width_k]``."""
+        and ``c_k = b_k + c_{k-1} @ W_k``: each ``[E * chunks, 1, width_k]``."""
         first, *others = list(self)[::2]
         folded = [first.bias]
         for layer in others:
             folded.append(torch.baddbmm(layer.bias, folded[-1], layer.weight))
+        folded = [_repeat(bias, chunks) for bias in folded]
         return [bias.neg() for bias in folded[:-1]], folded[-1]
+
+    @staticmethod
+    def _cached(key: object, build: Callable[[], T]) -> T:
+        """``build()``, kept for the innermost open :func:`frozen_weights` block when autograd
+        is off (and not inside ``torch.compile``)."""
+        if torch.is_grad_enabled() or torch.compiler.is_compiling():
+            return build()
+        cache = _FROZEN_WEIGHT_CACHE.get()
+        if cache is None:
+            return build()
+        if key not in cache:
+            cache[key] = build()
+        return cache[key]
+
+
+def _repeat(parameter: torch.Tensor, chunks: int) -> torch.Tensor:
+    """``[E, ...]`` to ``[E * chunks, ...]``, each member's entry repeated ``chunks`` times."""
+    if chunks == 1:
+        return parameter
+    return parameter.unsqueeze(1).expand(-1, chunks, *parameter.shape[1:]).flatten(0, 1)
 
 
 def _positive_int(name: str, value: int) -> int:
