@@ -139,7 +139,7 @@ class EnsembleMLP(nn.Sequential):
       runs on the batch ``E * chunks`` (each member's weight repeated ``chunks`` times), a
       multiple of ``T``. Activations stay in that layout from the first layer to the last.
       3 members on 2 threads: the forward from 54% to 67% of the fp32 GEMM peak, a training
-      epoch 12% faster (``docs/results.md``). Not under autocast: oneDNN threads its
+      epoch 9% faster (``docs/results.md``). Not under autocast: oneDNN threads its
       reduced-precision GEMMs itself.
     - **Folded biases** (ReLU, no autograd, no autocast: the planner's fp32 rollouts). Since
       ``relu(z + b) = max(z, -b) + b``, hidden layer ``k`` keeps
