@@ -19,7 +19,7 @@ Usage::
         [--model-dtype bfloat16] [--system-malloc]
 
 Like the recipes, it first calls :func:`pddm_torchrl.memory.retain_freed_memory`;
-``--system-malloc`` skips it (the A/B of that setting).
+``--system-malloc`` skips it (the A/B of that setting, `benchmarks/allocator.py`).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import tempfile
 import time
 
 import torch
+from allocator import add_system_malloc_flag, apply_allocator
 from omegaconf import OmegaConf
 
 from pddm_torchrl.checkpoint import save_checkpoint
@@ -40,7 +41,6 @@ from pddm_torchrl.loop import (
     make_model,
     make_planner,
 )
-from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import fit
 
 BAODING = {"R": 30, "T": 100, "N": 700, "H": 7, "gamma": 20.0, "beta": 0.7, "E": 3, "epochs": 40}
@@ -61,15 +61,9 @@ def main() -> None:
     parser.add_argument("--total", type=int, default=100_000)
     parser.add_argument("--random-rollouts", type=int, default=20)
     parser.add_argument("--model-dtype", choices=["float32", "bfloat16"], default="float32")
-    parser.add_argument(
-        "--system-malloc",
-        action="store_true",
-        help="keep glibc's default thresholds (skip retain_freed_memory, as the recipes do "
-        "with retain_freed_memory=false)",
-    )
+    add_system_malloc_flag(parser)
     args = parser.parse_args()
-    if not args.system_malloc:
-        retain_freed_memory()
+    allocator = apply_allocator(args)
     torch.set_num_threads(2)
 
     env = make_batched_env("baoding", {"direction": "ccw"}, args.num_envs, BAODING["T"])
@@ -131,7 +125,7 @@ def main() -> None:
     print(
         f"num_envs {args.num_envs}, planner model dtype {args.model_dtype}, "
         f"torch threads {torch.get_num_threads()}, "
-        f"{'glibc default malloc' if args.system_malloc else 'retain_freed_memory'}"
+        f"{allocator}"
     )
     rows_50k = 50_000 / 1000
     table = [

@@ -25,9 +25,9 @@ import time
 from collections.abc import Callable
 
 import torch
+from allocator import add_system_malloc_flag, apply_allocator
 from torch import nn
 
-from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import EnsembleDynamics, frozen_weights, make_optimizer, train_epoch
 
 OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
@@ -156,15 +156,9 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--repeats", type=int, default=2, help="epochs timed per variant")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument(
-        "--system-malloc",
-        action="store_true",
-        help="keep glibc's default thresholds (skip retain_freed_memory, as the recipes do "
-        "with retain_freed_memory=false)",
-    )
+    add_system_malloc_flag(parser)
     args = parser.parse_args()
-    if not args.system_malloc:
-        retain_freed_memory()
+    apply_allocator(args)
     if args.quick:
         args.rows = 5_000
     torch.set_num_threads(args.threads)

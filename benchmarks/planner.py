@@ -22,13 +22,13 @@ import argparse
 import time
 
 import torch
+from allocator import add_system_malloc_flag, apply_allocator
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import CEMPlanner as TorchRLCEMPlanner
 
-from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.planners import CEMPlanner, FilteredMPPIPlanner, RandomShootingPlanner
 
@@ -179,15 +179,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="baoding, 1 env only")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument(
-        "--system-malloc",
-        action="store_true",
-        help="keep glibc's default thresholds (skip retain_freed_memory, as the recipes do "
-        "with retain_freed_memory=false)",
-    )
+    add_system_malloc_flag(parser)
     args = parser.parse_args()
-    if not args.system_malloc:
-        retain_freed_memory()
+    apply_allocator(args)
     torch.set_num_threads(2)
     torch.manual_seed(0)
     peak = {name: gemm_peak_flops(dtype or torch.float32) for name, dtype in DTYPES.items()}

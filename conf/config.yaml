@@ -18,7 +18,7 @@ runs_root: runs
 run_dir: ${hydra:runtime.output_dir}
 eval_episodes: 0              # extra evaluation episodes per iteration (0: report the collected ones)
 video: false                  # write an mp4 of one evaluation episode per iteration
-retain_freed_memory: true     # glibc keeps freed blocks for reuse (planning ~10% faster; pddm_torchrl/memory.py)
+retain_freed_memory: true     # glibc keeps freed blocks for reuse (fp32 planning 12-24% faster; pddm_torchrl/memory.py)
 
 hydra:
   run:

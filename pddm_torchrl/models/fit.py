@@ -58,7 +58,7 @@ class SymmetryAugmentation:
 def make_optimizer(module: nn.Module, lr: float = 1e-3) -> torch.optim.Adam:
     """Adam over ``module``'s parameters (paper, appendix: learning rate ``1e-3``), with
     PyTorch's fused kernel: one pass over each parameter per step instead of one per update
-    term (one E = 3 epoch 7-10% faster here, ``docs/results.md``).
+    term (an E = 1 or 3 epoch 6-10% faster here, ``docs/results.md``).
 
     Examples:
         >>> model = EnsembleDynamics(observation_dim=4, action_dim=2, hidden_sizes=(32, 32))

@@ -88,7 +88,7 @@ class PlannerBase(TensorDictModuleBase):
     return is not finite (the model produced NaN or inf) get the worst score, so the output is
     always finite and inside the action spec. The world model's weights are taken as fixed for
     the duration of a call (:func:`~pddm_torchrl.models.frozen_weights`, which lets
-    :class:`~pddm_torchrl.models.EnsembleLinear` build its inference weight layout once a call).
+    :class:`~pddm_torchrl.models.EnsembleMLP` build its inference weight layout once a call).
 
     Randomness: the noise of a call is drawn once, from ``generator`` (or the global RNG), and
     shared by all environments of the batch. An environment's plan thus does not depend on the
