@@ -235,7 +235,7 @@ def per_member_mlp(mlp: EnsembleMLP, x: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("shared_input", [False, True])
-def test_row_split_equals_the_per_member_products(shared_input):
+def test_row_split_equals_the_per_member_products(shared_input, two_threads):
     """3 members on 2 threads split the rows in 2 chunks, in inference (folded biases) and in
     training; outputs and gradients are those of the members computed one by one."""
     mlp = EnsembleMLP(3, D + A, (16, 16), D)
@@ -244,36 +244,28 @@ def test_row_split_equals_the_per_member_products(shared_input):
     expected.square().sum().backward()
     expected_grads = [parameter.grad.clone() for parameter in mlp.parameters()]
     mlp.zero_grad()
-    torch.set_num_threads(2)
-    try:
-        assert balanced_row_chunks(3, x.shape[1], torch.get_num_threads()) == 2
-        with torch.no_grad():
-            inferred = mlp(x)
-        trained = mlp(x)
-        trained.square().sum().backward()
-    finally:
-        torch.set_num_threads(1)
+    assert balanced_row_chunks(3, x.shape[1], torch.get_num_threads()) == 2
+    with torch.no_grad():
+        inferred = mlp(x)
+    trained = mlp(x)
+    trained.square().sum().backward()
     torch.testing.assert_close(inferred, expected.detach(), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(trained, expected, atol=1e-5, rtol=1e-5)
     for parameter, grad in zip(mlp.parameters(), expected_grads, strict=True):
         torch.testing.assert_close(parameter.grad, grad, atol=1e-4, rtol=1e-4)
 
 
-def test_frozen_weights_builds_the_row_split_layout_once_a_block():
+def test_frozen_weights_builds_the_row_split_layout_once_a_block(two_threads):
     mlp = EnsembleMLP(3, D, (7,), 4)
     x = torch.randn(3, 2 * MIN_CHUNK_ROWS, D)
-    torch.set_num_threads(2)
-    try:
-        with torch.no_grad():
-            with frozen_weights():
-                first = mlp(x)
-                mlp[0].weight.add_(1.0)  # breaks the block's promise: the cached layout is used
-                inside = mlp(x)
-            after = mlp(x)
-            with frozen_weights():
-                next_block = mlp(x)
-    finally:
-        torch.set_num_threads(1)
+    with torch.no_grad():
+        with frozen_weights():
+            first = mlp(x)
+            mlp[0].weight.add_(1.0)  # breaks the block's promise: the cached layout is used
+            inside = mlp(x)
+        after = mlp(x)
+        with frozen_weights():
+            next_block = mlp(x)
     expected = per_member_mlp(mlp, x).detach()
     torch.testing.assert_close(inside, first)
     torch.testing.assert_close(after, expected, atol=1e-5, rtol=1e-5)
@@ -282,24 +274,22 @@ def test_frozen_weights_builds_the_row_split_layout_once_a_block():
 
 @pytest.mark.parametrize("ensemble_size", [1, 2, 3])
 @pytest.mark.parametrize("shared_input", [False, True])
-def test_inference_with_folded_biases_equals_the_plain_forward(ensemble_size, shared_input):
+def test_inference_with_folded_biases_equals_the_plain_forward(
+    ensemble_size, shared_input, two_threads
+):
     """Without autograd a ReLU MLP folds its biases forward (3 members on 2 threads also split
     the rows); the output is the plain forward's, in and out of a frozen_weights block, and a
     bias changed between blocks is seen by the next one."""
     mlp = EnsembleMLP(ensemble_size, D + A, (32, 32), D)
     x = torch.randn(1 if shared_input else ensemble_size, 2 * MIN_CHUNK_ROWS, D + A)
-    torch.set_num_threads(2)
-    try:
-        with torch.no_grad():
-            folded = mlp(x)
-            with frozen_weights():
-                mlp(x)
-                in_block = mlp(x)
-            mlp[2].bias.add_(0.5)
-            with frozen_weights():
-                changed = mlp(x)
-    finally:
-        torch.set_num_threads(1)
+    with torch.no_grad():
+        folded = mlp(x)
+        with frozen_weights():
+            mlp(x)
+            in_block = mlp(x)
+        mlp[2].bias.add_(0.5)
+        with frozen_weights():
+            changed = mlp(x)
     changed_plain = mlp(x)  # autograd on: the plain forward
     with torch.no_grad():
         mlp[2].bias.sub_(0.5)

@@ -416,7 +416,7 @@ def test_multisync_collector_workers_plan_with_updated_weights():
     assert (after[:, -4:] > 0).all()
 
 
-def test_planner_reads_ensemble_weights_changed_between_calls():
+def test_planner_reads_ensemble_weights_changed_between_calls(two_threads):
     """Weights written behind autograd's back between calls (as a collector's shared-memory
     sync does) are read by the next call: nothing of the model is kept from call to call."""
     from pddm_torchrl.models import EnsembleDynamics
@@ -437,17 +437,13 @@ def test_planner_reads_ensemble_weights_changed_between_calls():
 
     model, other = (EnsembleDynamics(DIM, DIM, hidden_sizes=(16, 16)) for _ in range(2))
     planner = make(model)
-    torch.set_num_threads(2)
-    try:
-        before = plan(planner)
-        with torch.no_grad():
-            for mine, theirs in zip(model.parameters(), other.parameters(), strict=True):
-                mine.data.copy_(theirs.data)  # no version-counter bump
-        after = plan(planner)
-        torch.testing.assert_close(after, plan(make(other)))
-        assert not torch.equal(before, after)
-    finally:
-        torch.set_num_threads(1)
+    before = plan(planner)
+    with torch.no_grad():
+        for mine, theirs in zip(model.parameters(), other.parameters(), strict=True):
+            mine.data.copy_(theirs.data)  # no version-counter bump
+    after = plan(planner)
+    torch.testing.assert_close(after, plan(make(other)))
+    assert not torch.equal(before, after)
 
 
 @pytest.mark.parametrize("model_dtype", [None, torch.bfloat16], ids=["fp32", "bf16"])

@@ -202,7 +202,7 @@ class EnsembleMLP(nn.Sequential):
     def _plain_forward(self, x: torch.Tensor, chunks: int) -> torch.Tensor:
         for module in self:
             if isinstance(module, EnsembleLinear):
-                weight, bias = self._parameters_for(module, chunks)
+                bias, weight = (self._repeated(p, chunks) for p in (module.bias, module.weight))
                 x = torch.baddbmm(bias, x, weight)
             else:
                 x = module(x)
@@ -212,19 +212,13 @@ class EnsembleMLP(nn.Sequential):
         *hidden, last = list(self)[::2]
         negated, output_bias = self._cached((self, chunks), lambda: self._folded_biases(chunks))
         for layer, floor in zip(hidden, negated, strict=True):
-            x = torch.bmm(x, self._parameters_for(layer, chunks)[0]).clamp_min_(floor)
-        return torch.bmm(x, self._parameters_for(last, chunks)[0]).add_(output_bias)
+            x = torch.bmm(x, self._repeated(layer.weight, chunks)).clamp_min_(floor)
+        return torch.bmm(x, self._repeated(last.weight, chunks)).add_(output_bias)
 
-    def _parameters_for(
-        self, layer: EnsembleLinear, chunks: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The layer's weight ``[E * chunks, K, H]`` and bias ``[E * chunks, 1, H]``, member
-        ``e`` at rows ``e * chunks`` to ``(e + 1) * chunks - 1``."""
-        if chunks == 1:
-            return layer.weight, layer.bias
-        return self._cached(
-            (layer, chunks), lambda: (_repeat(layer.weight, chunks), _repeat(layer.bias, chunks))
-        )
+    def _repeated(self, parameter: torch.Tensor, chunks: int) -> torch.Tensor:
+        """:func:`_repeat` of a layer's weight or bias, built once a :func:`frozen_weights`
+        block."""
+        return self._cached((parameter, chunks), lambda: _repeat(parameter, chunks))
 
     def _folded_biases(self, chunks: int) -> tuple[list[torch.Tensor], torch.Tensor]:
         """``-c_k`` of the hidden layers and ``c_L`` of the output layer, where ``c_1 = b_1``
