@@ -40,6 +40,8 @@ class TaskReward(TensorDictModuleBase):
 
     layout: ObservationLayout
     action_dim: int
+    #: The original code's score is averaged over this many last steps of an episode.
+    score_steps = 5
 
     def __init__(
         self,
@@ -100,6 +102,58 @@ class TaskReward(TensorDictModuleBase):
         if terminated.shape != next_observations.shape[:-1]:
             terminated = terminated.squeeze(-1)
         return self.success(next_observations[..., -1, :]) & ~terminated.any(-1)
+
+    def score(self, next_observation: torch.Tensor) -> torch.Tensor | None:
+        """The original code's (google-research/pddm) per-step score, shape ``[*B]``.
+
+        ``None`` for a task the original code does not have (the base class).
+
+        Args:
+            next_observation (Tensor): shape ``[*B, layout.dim]``.
+        """
+        return None
+
+    def episode_measures(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict[str, float]:
+        """The paper's and the original code's measures of one complete episode.
+
+        The base measure, present when the task has a :meth:`score`, is ``"original_score"``:
+        the mean of :meth:`score` over the episode's last :attr:`score_steps` observations (all
+        of them in a shorter episode, the drop's included), as the original code reported it.
+        Tasks add their own measures (``docs/tasks.md``).
+
+        Args:
+            next_observations (Tensor): the episode's next observations, shape
+                ``[T, layout.dim]`` with ``T >= 1``.
+            terminated (Tensor): bool, shape ``[T]`` or ``[T, 1]``.
+
+        Returns:
+            dict[str, float]: the measures by name; empty for a task without a score.
+
+        Examples:
+            >>> import torch
+            >>> observations = torch.zeros(6, 21)
+            >>> observations[:, 18] = torch.tensor([9.0, 0.1, 0.2, 0.3, 0.4, 0.5])  # valve angle
+            >>> measures = ValveReward().episode_measures(observations, torch.zeros(6, dtype=bool))
+            >>> round(measures["original_score"], 4)  # -|d| over the last 5 steps
+            -0.3
+        """
+        self._episode_terminated(next_observations, terminated)
+        score = self.score(next_observations[-self.score_steps :])
+        return {} if score is None else {"original_score": float(score.mean())}
+
+    def _episode_terminated(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> torch.Tensor:
+        """Check one episode's inputs (see :meth:`episode_measures`); ``terminated`` as ``[T]``."""
+        self.layout.check(next_observations, "next observations")
+        if next_observations.ndim != 2 or len(next_observations) == 0:
+            raise ValueError(
+                "Expected the next observations of one episode, shape [T, D] with T >= 1, "
+                f"got shape {tuple(next_observations.shape)}."
+            )
+        return terminated.reshape(len(next_observations)).bool()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[self.in_keys[0]]  # indexing raises KeyError; .get returns None
@@ -205,6 +259,10 @@ class ValveReward(TaskReward):
         """``|d| < 0.1`` rad, bool of shape ``[*B]``."""
         return self.angle_error(next_observation) < self.goal_threshold
 
+    def score(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """The original code's score ``-|d|`` (rad), shape ``[*B]``."""
+        return -self.angle_error(next_observation)
+
 
 # ---- baoding ----
 
@@ -281,15 +339,19 @@ class BaodingReward(TaskReward):
             dim=-2,
         )
 
-    def target_distances(self, next_observation: torch.Tensor) -> torch.Tensor:
-        """``||p_i - g_i||`` (m) of each ball, shape ``[*B, 2]``."""
-        targets_xy = torch.stack(
+    def targets_xy(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """The two targets' ``x, y`` (m, world frame), shape ``[*B, 2, 2]``."""
+        return torch.stack(
             [
                 self.layout.get(next_observation, "target1_xy"),
                 self.layout.get(next_observation, "target2_xy"),
             ],
             dim=-2,
         )
+
+    def target_distances(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``||p_i - g_i||`` (m) of each ball, shape ``[*B, 2]``."""
+        targets_xy = self.targets_xy(next_observation)
         heights = torch.full_like(targets_xy[..., :1], self.target_height)
         targets = torch.cat([targets_xy, heights], dim=-1)
         return torch.linalg.vector_norm(self.ball_positions(next_observation) - targets, dim=-1)
@@ -326,6 +388,109 @@ class BaodingReward(TaskReward):
         terminated = terminated.reshape(next_observations.shape[:-1])
         fraction = self.success(next_observations).to(next_observations.dtype).mean(-1)
         return (fraction >= self.success_fraction) & ~terminated.any(-1)
+
+    def score(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """The original code's score ``-(d_1 + d_2)`` (m), shape ``[*B]``.
+
+        ``d_i`` is ball ``i``'s horizontal distance (world ``x, y``; heights ignored) to its
+        target.
+        """
+        offsets = self.ball_positions(next_observation)[..., :2] - self.targets_xy(next_observation)
+        return -torch.linalg.vector_norm(offsets, dim=-1).sum(-1)
+
+    @staticmethod
+    def _pair_angle_changes(points_xy: torch.Tensor) -> torch.Tensor:
+        """Step-to-step changes (rad, in ``(-pi, pi]``) of the angle of the vector from point 1
+        to point 2, from world ``x`` towards ``y`` (counter-clockwise seen from above).
+
+        Args:
+            points_xy (Tensor): shape ``[*B, T, 2, 2]`` (points 1 and 2, then ``x, y``).
+
+        Returns:
+            Tensor: shape ``[*B, T - 1]``.
+        """
+        vector = points_xy[..., 1, :] - points_xy[..., 0, :]
+        angle = torch.atan2(vector[..., 1], vector[..., 0])
+        return wrapped_angle_difference(angle[..., 1:], angle[..., :-1])
+
+    def commanded_direction(self, next_observations: torch.Tensor) -> torch.Tensor:
+        """The targets' rotation sign: ``+1`` counter-clockwise seen from above, ``-1`` clockwise.
+
+        The sign of the accumulated turn of the target-1 -> target-2 vector over the
+        observations; ``+1`` (the training task's ``"ccw"``) when it does not turn, as in a
+        one-step episode.
+
+        Args:
+            next_observations (Tensor): shape ``[*B, T, 40]``.
+
+        Returns:
+            Tensor: shape ``[*B]``, of the observations' dtype.
+        """
+        turn = self._pair_angle_changes(self.targets_xy(next_observations)).sum(-1)
+        return torch.where(turn < 0, -1.0, 1.0).to(next_observations.dtype)
+
+    def rotation(self, next_observations: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+        """Running rotation (degrees) of the ball pair in the commanded direction, up to a drop.
+
+        At observation ``t``: the sum of the step-to-step changes, each wrapped to
+        ``(-pi, pi]``, of the angle of the ball-1 -> ball-2 vector in the palm plane (world
+        ``x, y``) from observation 0 to ``t``, times :meth:`commanded_direction` (positive: the
+        balls turned the way the targets do). Only observations before the first ``terminated``
+        one count: with the first drop at observation ``k``, the rotation stays at its value of
+        observation ``k - 1`` (a dropped ball's position says nothing about the rotation).
+
+        Args:
+            next_observations (Tensor): shape ``[*B, T, 40]``.
+            terminated (Tensor): bool, shape ``[*B, T]``.
+
+        Returns:
+            Tensor: shape ``[*B, T]``, 0 at observation 0.
+
+        Examples:
+            >>> import torch
+            >>> angles = torch.deg2rad(torch.tensor([170.0, 180.0, -170.0, -160.0]))
+            >>> observations = torch.zeros(4, 40)
+            >>> observations[:, 30] = 0.03 * torch.cos(angles)  # ball 2 around ball 1
+            >>> observations[:, 31] = 0.03 * torch.sin(angles)
+            >>> observations[:, 38] = torch.cos(angles)  # ccw targets
+            >>> observations[:, 39] = torch.sin(angles)
+            >>> BaodingReward().rotation(observations, torch.zeros(4, dtype=bool)).round()
+            tensor([ 0., 10., 20., 30.])
+        """
+        held = terminated.cumsum(-1) == 0
+        changes = self._pair_angle_changes(self.ball_positions(next_observations)[..., :2])
+        changes = torch.where(held[..., 1:], changes, torch.zeros_like(changes))
+        running = torch.cat([changes.new_zeros(*changes.shape[:-1], 1), changes.cumsum(-1)], -1)
+        sign = self.commanded_direction(next_observations).unsqueeze(-1)
+        return torch.rad2deg(sign * running)
+
+    def episode_measures(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict[str, float]:
+        """``original_score`` (see :class:`TaskReward`) and the paper's rotation measures.
+
+        - ``"rotation"``: the ball pair's rotation in the commanded direction up to the drop
+          (degrees; :meth:`rotation` at the last observation);
+        - ``"turn90"``, ``"turn180"``: ``1.0`` if the running rotation reached 90 (180) degrees
+          before any drop (the paper's real-robot successes, "90 and 180 degree turns" without
+          dropping the balls), else ``0.0``. Reaching counts: turning back afterwards keeps it.
+
+        Args:
+            next_observations (Tensor): shape ``[T, 40]``, ``T >= 1``.
+            terminated (Tensor): bool, shape ``[T]`` or ``[T, 1]``.
+
+        Returns:
+            dict[str, float]: ``original_score``, ``rotation``, ``turn90``, ``turn180``.
+        """
+        terminated = self._episode_terminated(next_observations, terminated)
+        running = self.rotation(next_observations, terminated)
+        reached = running.max()
+        return {
+            **super().episode_measures(next_observations, terminated),
+            "rotation": float(running[-1]),
+            "turn90": float(reached >= 90.0),
+            "turn180": float(reached >= 180.0),
+        }
 
 
 # ---- cube ----
@@ -451,6 +616,14 @@ class CubeReward(TaskReward):
         error = self.orientation_error(next_observation)
         return (error < self.success_threshold) & ~self.dropped(next_observation)
 
+    def score(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """The original code's score ``-||e||`` (rad), shape ``[*B]``.
+
+        The original code did not wrap ``e`` (nor did its reward); here ``e`` is wrapped as in
+        the reward, so that a cube at its goal scores 0 whichever way its angles were reached.
+        """
+        return -self.orientation_error(next_observation)
+
 
 # ---- handwriting ----
 
@@ -492,7 +665,8 @@ class HandwritingReward(TaskReward):
     A step succeeds when ``||p_xy - g|| <`` :attr:`success_distance` and the tip touches the
     paper (``|p_z| <`` :attr:`success_height`); an episode succeeds when it has no drop, its
     mean tracking error is below :attr:`success_distance` and its mean ``|p_z|`` below
-    :attr:`success_height`.
+    :attr:`success_height`. The original code has no handwriting task, so there is no
+    :meth:`score` and :meth:`episode_measures` returns no measure.
 
     Keyword Args:
         observation_key, action_key, reward_key, terminated_key (NestedKey): as in
