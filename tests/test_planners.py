@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+import pathlib
+
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -12,6 +16,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, ParallelEnv, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from pddm_torchrl.loop import make_planner as make_planner_from_config
 from pddm_torchrl.planners import (
     CEMPlanner,
     FilteredMPPIPlanner,
@@ -153,7 +158,7 @@ def test_mppi_more_samples_not_worse():
 def test_filtered_noise_has_the_covariance_of_eq_3_4():
     beta, noise_std = 0.6, 0.9
     planner = make_planner("mppi", num_samples=20000, beta=beta, noise_std=noise_std, horizon=7)
-    noise = planner.filtered_noise(planner.sample_noise())  # [N, H, A]
+    noise = planner.filtered_noise(planner.sample_noise(torch.Size()))  # [N, H, A]
     samples = noise.permute(0, 2, 1).reshape(-1, 7)
     empirical = samples.T @ samples / samples.shape[0]
     # Unrolling n_t = beta u_t + (1 - beta) n_{t-1} step by step gives the covariance.
@@ -183,9 +188,47 @@ def test_filter_matrix_is_the_unrolled_recursion():
 
 def test_narrow_fraction_scales_the_last_samples():
     planner = make_planner("mppi", num_samples=1000, narrow_fraction=0.1, narrow_scale=0.3)
-    noise = planner.filtered_noise(planner.sample_noise())
+    noise = planner.filtered_noise(planner.sample_noise(torch.Size()))
     wide, narrow = noise[:900].std(), noise[900:].std()
     assert torch.isclose(narrow / wide, torch.tensor(0.3), rtol=0.15)
+
+
+def one_dim_mppi(**options) -> FilteredMPPIPlanner:
+    """MPPI on the line ``s' = s + a`` (reward ``s'``) whose noise is the raw draws."""
+    model = TensorDictModule(Line(), ["observation", "action"], [("next", "observation")])
+    reward = TensorDictModule(lambda s: s, [("next", "observation")], [("next", "reward")])
+    options = {"action_spec": Bounded(-1.0, 1.0, shape=(1,)), "noise_std": 1.0, **options}
+    return FilteredMPPIPlanner(model, reward, filter="action", horizon=3, num_samples=2, **options)
+
+
+def test_action_filter_without_noise_holds_the_last_action():
+    planner = make_planner("mppi", filter="action", beta=0.3)
+    last_action = torch.tensor([[0.4, -0.7], [0.1, 0.9]])  # [B, A]
+    plan = last_action.unsqueeze(-2).expand(2, 5, DIM)
+    candidates = planner.candidates(plan, last_action, torch.zeros(2, 128, 5, DIM))
+    assert torch.allclose(candidates, last_action[:, None, None, :].expand_as(candidates))
+
+
+def test_action_filter_follows_the_original_recurrence_then_clips():
+    planner = one_dim_mppi(beta=0.5)
+    plan = torch.tensor([[0.2], [0.4], [-0.2]])  # mu [H, A]
+    noise = torch.tensor([[[0.1], [-0.2], [0.3]], [[2.0], [0.0], [0.0]]])  # [N, H, A]
+    candidates = planner.candidates(plan, torch.tensor([0.6]), noise)
+    # a_0 = 0.5 (mu_0 + u_0) + 0.5 a_prev, a_t = 0.5 (mu_t + u_t) + 0.5 a_{t-1}; the clip into
+    # [-1, 1] comes after the recursion (a_0 = 1.4 of the second sample still feeds a_1)
+    expected = torch.tensor([[[0.45], [0.325], [0.2125]], [[1.0], [0.9], [0.35]]])
+    assert torch.allclose(candidates, expected)
+
+
+def test_action_filter_starts_from_the_box_centre_after_a_reset():
+    planner = one_dim_mppi(beta=0.5, action_spec=Bounded(0.0, 1.0, shape=(1,)))
+    previous_plan = torch.tensor([0.9, 0.2, 0.2]).reshape(1, 3, 1).expand(2, 3, 1)
+    is_init = torch.tensor([[True], [False]])
+    _, plan = planner.plan_step(torch.zeros(2, 1), previous_plan, is_init, torch.zeros(2, 2, 3, 1))
+    # without noise every candidate is the filtered mean: from the centre 0.5 after the reset,
+    # else from the executed 0.9 over the shifted mean (0.2, 0.2, 0.2)
+    assert torch.allclose(plan[0], torch.full((3, 1), 0.5))
+    assert torch.allclose(plan[1], torch.tensor([[0.55], [0.375], [0.2875]]))
 
 
 # ---- warm start and batching ----
@@ -195,11 +238,13 @@ def test_warm_start_shifts_by_one_and_resets_flagged_envs():
     planner = make_planner("mppi")
     previous = torch.randn(3, 5, DIM)
     is_init = torch.tensor([[False], [True], [False]])
-    warm = planner.warm_start(previous, is_init)
+    warm, last_action = planner.warm_start(previous, is_init)
     for env in (0, 2):
         assert torch.equal(warm[env, :-1], previous[env, 1:])
         assert torch.equal(warm[env, -1], previous[env, -1])
+        assert torch.equal(last_action[env], previous[env, 0])
     assert torch.equal(warm[1], torch.zeros(5, DIM))
+    assert torch.equal(last_action[1], torch.zeros(DIM))
 
 
 @pytest.mark.parametrize("name", sorted(PLANNERS))
@@ -219,27 +264,88 @@ def test_is_init_resets_exactly_the_reset_envs(name):
     assert not torch.isclose(first[~reset], second[~reset]).all(dim=(-1, -2)).any()
 
 
+class RecordingPointMass(PointMass):
+    """The point mass, keeping the candidate actions ``[*B, N, A]`` of each predicted step."""
+
+    def __init__(self):
+        super().__init__()
+        self.actions = []
+
+    def forward(self, observation, action):
+        self.actions.append(action)
+        return super().forward(observation, action)
+
+
 @pytest.mark.parametrize("name", sorted(PLANNERS))
-def test_batched_envs_plan_like_single_envs(name):
-    observation = torch.rand(2, 3, DIM)
-    previous = torch.rand(2, 3, 5, DIM) * 2 - 1
-    is_init = torch.rand(2, 3, 1) > 0.5
-    planner = make_planner(name, ensemble=True)
-    batched = planner(
-        TensorDict(observation=observation, is_init=is_init, _plan=previous, batch_size=[2, 3])
+def test_identical_observations_in_a_batch_draw_their_own_candidates(name):
+    planner_class, options = PLANNERS[name]
+    dynamics = RecordingPointMass()
+    model = TensorDictModule(dynamics, ["observation", "action"], [("next", "observation")])
+    planner = planner_class(
+        model,
+        make_reward(),
+        Bounded(-1.0, 1.0, shape=(DIM,)),
+        horizon=5,
+        generator=torch.Generator().manual_seed(0),
+        **options,
     )
-    for index in [(0, 0), (0, 2), (1, 1)]:
-        planner.generator.manual_seed(0)
-        single = planner(
-            TensorDict(
-                observation=observation[index],
-                is_init=is_init[index],
-                _plan=previous[index],
-                batch_size=[],
-            )
-        )
-        assert torch.allclose(batched["action"][index], single["action"], atol=1e-5)
-        assert torch.allclose(batched["next", "_plan"][index], single["next", "_plan"], atol=1e-5)
+    data = planner(TensorDict(observation=torch.full((2, DIM), 0.5), batch_size=[2]))
+    first_candidates = dynamics.actions[0]  # [2, N, A]: the first step of each candidate
+    differs = (first_candidates[0] != first_candidates[1]).any(-1)
+    assert differs.float().mean() > 0.9  # all but random shooting's shared warm start
+    assert not torch.equal(data["action"][0], data["action"][1])
+
+
+def quadratic_reward(next_observation: torch.Tensor) -> torch.Tensor:
+    return -next_observation.square().sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_a_batch_plans_like_separate_calls_in_distribution(name):
+    """Over many seeds, each env of a batch gets the first-action mean and spread of planning
+    it alone, and two envs with the same observation are uncorrelated (shared noise: 1)."""
+    planner_class, options = PLANNERS[name]
+    model = TensorDictModule(PointMass(), ["observation", "action"], [("next", "observation")])
+    reward = TensorDictModule(quadratic_reward, [("next", "observation")], [("next", "reward")])
+    planner = planner_class(
+        model,
+        reward,
+        Bounded(-1.0, 1.0, shape=(DIM,)),
+        horizon=5,
+        generator=torch.Generator(),
+        **{**options, "num_samples": 32, "num_elites": 4} if name == "cem" else options,
+    )
+    distinct = torch.tensor([[0.5, -0.3], [-0.2, 0.8]])
+    batch = distinct[[0, 1, 0]]  # envs 0 and 2 are identical
+
+    def first_action(observation, seed):
+        planner.generator.manual_seed(seed)
+        data = TensorDict(observation=observation, batch_size=observation.shape[:-1])
+        return planner(data)["action"]
+
+    seeds = range(300)
+    batched = torch.stack([first_action(batch, seed) for seed in seeds])  # [S, 3, A]
+    single = torch.stack(
+        [torch.stack([first_action(o, 1000 + seed) for o in distinct]) for seed in seeds]
+    )  # [S, 2, A]
+    single = single[:, [0, 1, 0]]
+    single_std = single.std(0)
+    assert (single_std > 0.01).all()  # the statistics below are not degenerate
+    assert ((batched.mean(0) - single.mean(0)).abs() < 0.4 * single_std).all()
+    assert ((batched.std(0) / single_std - 1).abs() < 0.25).all()
+    same_observation = torch.stack([batched[:, 0], batched[:, 2]], dim=-1)  # [S, A, 2]
+    correlation = [torch.corrcoef(pair.T)[0, 1] for pair in same_observation.unbind(1)]
+    assert (torch.stack(correlation).abs() < 0.3).all(), correlation
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_the_generator_seed_reproduces_the_actions(name):
+    def actions(seed):
+        planner = make_planner(name, seed=seed)
+        return make_env(planner, batch_size=(3,)).rollout(4, planner)["action"]
+
+    assert torch.equal(actions(7), actions(7))
+    assert not torch.equal(actions(7), actions(8))
 
 
 @pytest.mark.parametrize("name", sorted(PLANNERS))
@@ -353,8 +459,9 @@ def test_custom_keys_are_honoured():
     [
         ({"horizon": 0}, "horizon must be a positive integer"),
         ({"num_samples": 2.5}, "num_samples must be a positive integer"),
-        ({"gamma": 0.0}, r"gamma must be a number in \(0.0, inf\]"),
-        ({"beta": 1.5}, r"beta must be a number in \(0.0, 1.0\]"),
+        ({"gamma": 0.0}, r"gamma must be a finite number in \(0.0, inf\)"),
+        ({"beta": 1.5}, r"beta must be a finite number in \(0.0, 1.0\]"),
+        ({"filter": "actions"}, "filter must be 'noise' or 'action', got 'actions'"),
         ({"model_dtype": torch.float64}, "model_dtype must be None, torch.bfloat16"),
         ({"plan_key": "plan"}, "plan_key must be private"),
     ],
@@ -362,6 +469,34 @@ def test_custom_keys_are_honoured():
 def test_bad_options_raise_clear_errors(options, message):
     with pytest.raises(ValueError, match=message):
         make_planner("mppi", **options)
+
+
+@pytest.mark.parametrize(
+    ("name", "key", "value"),
+    [
+        ("mppi", "gamma", math.inf),
+        ("mppi", "noise_std", math.inf),
+        ("mppi", "noise_std", math.nan),
+        ("cem", "noise_std", math.inf),
+    ],
+)
+def test_non_finite_settings_are_rejected(name, key, value):
+    with pytest.raises(ValueError, match=f"{key} must be a finite number"):
+        make_planner(name, **{key: value})
+
+
+@pytest.mark.parametrize("name", ["mppi", "cem", "random_shooting"])
+def test_every_planner_config_builds_its_planner(name):
+    conf = pathlib.Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(str(conf), version_base=None):
+        cfg = compose("config", ["+task=valve", f"planner={name}"])
+    spec = Bounded(-1.0, 1.0, shape=(DIM,))
+    planner = make_planner_from_config(cfg.planner, make_model(False), make_reward(), spec)
+    assert isinstance(planner, PLANNERS[name][0])
+    if name == "mppi":
+        assert planner.filter == "noise"
+        num_narrow = int((planner.sample_std < planner.noise_std).sum())
+        assert num_narrow == int(0.1 * cfg.task.num_samples)
 
 
 def test_unbounded_action_spec_is_rejected():

@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
-from torchrl.envs import TensorDictPrimer
+from torchrl.envs import Compose, TensorDictPrimer, Transform
 
 from pddm_torchrl.models.ensemble import frozen_weights
 
@@ -35,11 +35,29 @@ def check_positive_int(name: str, value) -> int:
 
 
 def check_in_interval(name: str, value, low: float, high: float, *, open_low: bool = False):
-    """Return ``value`` as a float if it lies in ``[low, high]`` (``(low, high]`` if open_low)."""
+    """Return ``value`` as a float if it is a finite number in ``[low, high]`` (``(low, high]``
+    if ``open_low``); infinite and NaN values are rejected whatever the bounds.
+
+    Examples:
+        >>> check_in_interval("beta", 1, 0.0, 1.0, open_low=True)
+        1.0
+        >>> check_in_interval("gamma", float("inf"), 0.0, float("inf"), open_low=True)
+        Traceback (most recent call last):
+        ...
+        ValueError: gamma must be a finite number in (0.0, inf), got inf.
+    """
     is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (is_number and (value > low if open_low else value >= low) and value <= high):
-        bracket = "(" if open_low else "["
-        raise ValueError(f"{name} must be a number in {bracket}{low}, {high}], got {value!r}.")
+    if not (
+        is_number
+        and math.isfinite(value)
+        and (value > low if open_low else value >= low)
+        and value <= high
+    ):
+        opening = "(" if open_low else "["
+        closing = "]" if math.isfinite(high) else ")"
+        raise ValueError(
+            f"{name} must be a finite number in {opening}{low}, {high}{closing}, got {value!r}."
+        )
     return float(value)
 
 
@@ -75,7 +93,8 @@ class PlannerBase(TensorDictModuleBase):
     ``[*B, H, A]`` (private key ``plan_key``, created by :meth:`make_tensordict_primer`) and
     ``is_init`` ``[*B, 1]``. The previous plan is shifted by one step (its last row repeated)
     and reset to the centre of the action box wherever ``is_init`` is true; the subclass
-    optimizes it (:meth:`_optimize`); the planner writes the plan's first action under
+    optimizes it (:meth:`_optimize`, which also gets the previous plan's first row: the action
+    executed at the previous step); the planner writes the plan's first action under
     ``action_key`` and the plan under ``("next", plan_key)``. Without ``is_init`` no
     environment is reset (add :class:`~torchrl.envs.InitTracker` to the env); without a
     previous plan every environment starts from the centre of the box.
@@ -91,11 +110,14 @@ class PlannerBase(TensorDictModuleBase):
     block, also when compiled, which lets :class:`~pddm_torchrl.models.EnsembleDynamics` build
     its inference weight layout once a call).
 
-    Randomness: the noise of a call is drawn once, from ``generator`` (or the global RNG), and
-    shared by all environments of the batch. An environment's plan thus does not depend on the
-    batch it is planned in: a batch gives the same actions as its environments planned one by
-    one from the same generator state. Copies of a planner (collector workers) carry a copy of
-    the generator's state and so draw the same noise as each other; with the global RNG
+    Randomness: each call draws its noise from ``generator`` (or the global RNG), outside the
+    (possibly compiled) planning step, and every environment of the batch draws its own
+    (:meth:`sample_noise` returns ``[*B, ...]``), as the separate rollouts of the original code
+    did. Two environments with the same observation thus get different candidates and
+    actions, and a batch of ``B`` environments plans like ``B`` separate calls in distribution,
+    not bit for bit. The same generator seed and batch shape give the same actions, so seeded
+    runs are reproducible. Copies of a planner (collector workers) carry a copy of the
+    generator's state and so draw the same noise as each other; with the global RNG
     (``generator=None``) each process draws from its own RNG.
 
     Args:
@@ -129,6 +151,14 @@ class PlannerBase(TensorDictModuleBase):
         is_init_key (NestedKey): defaults to ``"is_init"``.
         plan_key (NestedKey): the private warm-start entry, its last part starting with
             ``"_"`` (collectors drop such entries from their output). Defaults to ``"_plan"``.
+        model_state_key (NestedKey, optional): an entry ``[*B, S]`` of the input that the world
+            model needs besides the observation (the physics state of
+            :class:`~pddm_torchrl.models.SimulatorDynamics`): it is expanded along the
+            candidates like the observation, given to the world model at every horizon step
+            (under the same key) and replaced by the model's ``("next", model_state_key)``.
+            The world model's ``make_env_transform()`` (the env transform writing the entry) is
+            then part of :meth:`make_tensordict_primer`. Defaults to ``None`` (the world model
+            reads the observation only).
     """
 
     def __init__(
@@ -149,6 +179,7 @@ class PlannerBase(TensorDictModuleBase):
         terminated_key: NestedKey = "terminated",
         is_init_key: NestedKey = "is_init",
         plan_key: NestedKey = "_plan",
+        model_state_key: NestedKey | None = None,
     ):
         super().__init__()
         self.horizon = check_positive_int("horizon", horizon)
@@ -179,6 +210,9 @@ class PlannerBase(TensorDictModuleBase):
         self.is_init_key = unravel_key(is_init_key)
         self.plan_key = unravel_key(plan_key)
         self.in_keys = [self.observation_key, self.is_init_key, self.plan_key]
+        self.model_state_key = None if model_state_key is None else unravel_key(model_state_key)
+        if self.model_state_key is not None:
+            self.in_keys.append(self.model_state_key)
         self.out_keys = [self.action_key, _next(plan_key)]
         low, high = _box_bounds(action_spec, self.action_key)
         self.action_dim = low.numel()
@@ -204,26 +238,44 @@ class PlannerBase(TensorDictModuleBase):
 
     # ---- scoring ----
 
-    def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def predict(
+        self, observation: torch.Tensor | TensorDictBase, action: torch.Tensor
+    ) -> torch.Tensor | TensorDictBase:
         """One world-model step through its TensorDict interface.
 
         Args:
-            observation (Tensor): shape ``[*B, D]`` or ``[E, *B, D]``.
+            observation (Tensor or TensorDictBase): shape ``[*B, D]`` or ``[E, *B, D]``; with
+                ``model_state_key``, a TensorDict ``[*B]`` holding the observation and the
+                model state.
             action (Tensor): shape ``[*B, A]``.
 
         Returns:
             Tensor: the next observation, ``[*B, D]`` or ``[E, *B, D]``, in the dtype of
-            ``observation``.
+            ``observation``; with ``model_state_key``, a TensorDict ``[*B]`` holding the next
+            observation and the next model state.
         """
-        data = TensorDict(batch_size=[])
-        data.set(self.observation_key, observation)
+        with_state = isinstance(observation, TensorDictBase)
+        if with_state:
+            data = observation.copy()
+            observation = observation.get(self.observation_key)
+        else:
+            data = TensorDict(batch_size=[])
+            data.set(self.observation_key, observation)
         data.set(self.action_key, action)
         if self.model_dtype is None:
             data = self.world_model(data)
         else:
             with torch.autocast(observation.device.type, dtype=self.model_dtype):
                 data = self.world_model(data)
-        return data.get(self.next_observation_key).to(observation.dtype)
+        next_observation = data.get(self.next_observation_key).to(observation.dtype)
+        if not with_state:
+            return next_observation
+        next_state = data.get(_next(self.model_state_key))
+        return (
+            data.empty()
+            .set(self.observation_key, next_observation)
+            .set(self.model_state_key, next_state)
+        )
 
     def step_reward(
         self, action: torch.Tensor, next_observation: torch.Tensor
@@ -264,18 +316,26 @@ class PlannerBase(TensorDictModuleBase):
         ``terminal_reward``. Non-finite returns are replaced by ``-inf`` (the worst score).
 
         Args:
-            observation (Tensor): the current observations, shape ``[*B, D]``.
+            observation (Tensor or TensorDictBase): the current observations, shape
+                ``[*B, D]``; with ``model_state_key``, a TensorDict ``[*B]`` holding them and
+                the model state.
             actions (Tensor): the candidates, shape ``[*B, N, H, A]``.
 
         Returns:
             Tensor: shape ``[*B, N]``.
         """
-        state = observation.unsqueeze(-2).expand(*actions.shape[:-2], observation.shape[-1])
+        if isinstance(observation, TensorDictBase):
+            state = observation.unsqueeze(-1).expand(*actions.shape[:-2])
+        else:
+            state = observation.unsqueeze(-2).expand(*actions.shape[:-2], observation.shape[-1])
         total = terminated = None
         for t in range(actions.shape[-2]):
             action = actions[..., t, :]
             state = self.predict(state, action)
-            reward, step_terminated = self.step_reward(action, state)
+            next_observation = (
+                state.get(self.observation_key) if isinstance(state, TensorDictBase) else state
+            )
+            reward, step_terminated = self.step_reward(action, next_observation)
             if step_terminated is not None:
                 terminated = step_terminated if terminated is None else terminated | step_terminated
             if terminated is not None:
@@ -287,28 +347,67 @@ class PlannerBase(TensorDictModuleBase):
 
     # ---- the control step ----
 
-    def warm_start(self, previous_plan: torch.Tensor, is_init: torch.Tensor) -> torch.Tensor:
-        """The previous plan shifted by one step (last row repeated), reset where ``is_init``.
+    def warm_start(
+        self, previous_plan: torch.Tensor, is_init: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The previous plan shifted by one step (last row repeated) and the action executed
+        at the previous step (the previous plan's first row), both reset to the centre of the
+        action box where ``is_init``.
 
         Args:
             previous_plan (Tensor): shape ``[*B, H, A]``.
             is_init (Tensor): bool, shape ``[*B, 1]`` (or ``[*B]``).
 
         Returns:
-            Tensor: shape ``[*B, H, A]``.
+            plan (Tensor, shape ``[*B, H, A]``) and last action (Tensor, shape ``[*B, A]``).
         """
-        shifted = torch.cat([previous_plan[..., 1:, :], previous_plan[..., -1:, :]], dim=-2)
         reset = is_init.reshape(*previous_plan.shape[:-2], 1, 1)
-        return torch.where(reset, self.action_center, shifted)
+        previous_plan = torch.where(reset, self.action_center, previous_plan)
+        shifted = torch.cat([previous_plan[..., 1:, :], previous_plan[..., -1:, :]], dim=-2)
+        return shifted, previous_plan[..., 0, :]
 
-    def sample_noise(self) -> torch.Tensor:
-        """The random draws of one call, shared by the batch (shape set by the subclass)."""
+    def random_draws(
+        self, batch_shape: torch.Size, *shape: int, uniform: bool = False
+    ) -> torch.Tensor:
+        """Independent draws of shape ``[*B, *shape]`` from ``generator``, on the device of the
+        action box: standard normal, or uniform in ``[0, 1)`` if ``uniform``.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict.nn import TensorDictModule
+            >>> from torchrl.data import Bounded
+            >>> from pddm_torchrl.planners import FilteredMPPIPlanner
+            >>> unused = TensorDictModule(lambda x: x, ["observation"], ["observation"])
+            >>> planner = FilteredMPPIPlanner(
+            ...     unused, unused, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=8,
+            ...     generator=torch.Generator().manual_seed(0),
+            ... )
+            >>> draws = planner.random_draws(torch.Size([3]), 8, 5, 2)
+            >>> draws.shape
+            torch.Size([3, 8, 5, 2])
+            >>> bool((draws[0] != draws[1]).all())  # each environment draws its own
+            True
+        """
+        sample = torch.rand if uniform else torch.randn
+        return sample(
+            (*batch_shape, *shape), generator=self.generator, device=self.action_low.device
+        )
+
+    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
+        """The random draws of one call, ``[*B, ...]`` (the rest of the shape set by the
+        subclass): each environment of the batch draws its own (:meth:`random_draws`)."""
         raise NotImplementedError
 
     def _optimize(
-        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        plan: torch.Tensor,
+        last_action: torch.Tensor,
+        noise: torch.Tensor,
     ) -> torch.Tensor:
-        """The optimized plan ``[*B, H, A]`` from the warm start ``plan`` ``[*B, H, A]``."""
+        """The optimized plan ``[*B, H, A]`` from the observation ``[*B, D]``, the warm start
+        ``plan`` ``[*B, H, A]``, the last executed action ``[*B, A]`` (see
+        :meth:`warm_start`) and the draws ``noise`` of :meth:`sample_noise`."""
         raise NotImplementedError
 
     def plan_step(
@@ -327,13 +426,14 @@ class PlannerBase(TensorDictModuleBase):
             observation (Tensor): shape ``[*B, D]``.
             previous_plan (Tensor): shape ``[*B, H, A]``.
             is_init (Tensor): bool, shape ``[*B, 1]``.
-            noise (Tensor): the draws of :meth:`sample_noise`.
+            noise (Tensor): the draws of :meth:`sample_noise`, shape ``[*B, ...]``.
 
         Returns:
             action (Tensor, shape ``[*B, A]``) and plan (Tensor, shape ``[*B, H, A]``).
         """
         with frozen_weights():
-            plan = self._optimize(observation, self.warm_start(previous_plan, is_init), noise)
+            plan, last_action = self.warm_start(previous_plan, is_init)
+            plan = self._optimize(observation, plan, last_action, noise)
         plan = self.clip_to_box(plan)
         return plan[..., 0, :], plan
 
@@ -354,22 +454,39 @@ class PlannerBase(TensorDictModuleBase):
         is_init = tensordict.get(self.is_init_key, None)
         if is_init is None:
             is_init = torch.zeros((*batch_shape, 1), dtype=torch.bool, device=observation.device)
-        noise = self.sample_noise()
+        if self.model_state_key is not None:
+            model_state = tensordict.get(self.model_state_key, None)
+            if model_state is None:
+                raise KeyError(
+                    f"The planner's world model needs {self.model_state_key!r} "
+                    "(model_state_key) in the input: append make_tensordict_primer() to the env."
+                )
+            observation = TensorDict(
+                {self.observation_key: observation, self.model_state_key: model_state},
+                batch_size=batch_shape,
+            )
+        noise = self.sample_noise(batch_shape)
         action, plan = self._plan_step_fn()(observation, previous_plan, is_init, noise)
         tensordict.set(self.action_key, action)
         tensordict.set(_next(self.plan_key), plan)
         return tensordict
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
+    def make_tensordict_primer(self) -> Transform:
         """A :class:`~torchrl.envs.TensorDictPrimer` declaring the warm-start entry.
 
         Append it to the environment (``env.append_transform(planner.make_tensordict_primer())``)
         so that the plan ``[*B, H, A]`` is carried from step to step by the env and collectors.
+        With ``model_state_key`` it is a :class:`~torchrl.envs.Compose` of the primer and the
+        world model's ``make_env_transform()``, which writes the model state: append it to each
+        single env (inside the factory of a batched env).
         """
-        return TensorDictPrimer(
+        primer = TensorDictPrimer(
             {self.plan_key: Unbounded(shape=(self.horizon, self.action_dim))},
             expand_specs=True,
         )
+        if self.model_state_key is None:
+            return primer
+        return Compose(primer, self.world_model.make_env_transform())
 
     def __getstate__(self):
         # The compiled step is rebuilt on first use; the generator travels as its state bytes

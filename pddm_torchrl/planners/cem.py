@@ -88,12 +88,10 @@ class CEMPlanner(PlannerBase):
         self.alpha = check_in_interval("alpha", alpha, 0.0, 1.0, open_low=True)
         self.noise_std = check_in_interval("noise_std", noise_std, 0.0, math.inf, open_low=True)
 
-    def sample_noise(self) -> torch.Tensor:
-        """Standard-normal draws of one call, shape ``[M, N, H, A]``."""
-        return torch.randn(
-            (self.iterations, self.num_samples, self.horizon, self.action_dim),
-            generator=self.generator,
-            device=self.action_low.device,
+    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
+        """Standard-normal draws of one call, shape ``[*B, M, N, H, A]``."""
+        return self.random_draws(
+            batch_shape, self.iterations, self.num_samples, self.horizon, self.action_dim
         )
 
     def elites(self, observation: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
@@ -112,11 +110,15 @@ class CEMPlanner(PlannerBase):
         )
 
     def _optimize(
-        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        plan: torch.Tensor,
+        last_action: torch.Tensor,
+        noise: torch.Tensor,
     ) -> torch.Tensor:
         mean = plan
         var = (self.noise_std * self.action_half_range).square().expand_as(plan)
-        for draws in noise.unbind(0):
+        for draws in noise.unbind(-4):  # [*B, N, H, A] per iteration
             candidates = self.clip_to_box(mean.unsqueeze(-3) + var.sqrt().unsqueeze(-3) * draws)
             mean, var = self.refit(mean, var, self.elites(observation, candidates))
         return mean

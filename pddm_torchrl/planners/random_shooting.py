@@ -63,20 +63,20 @@ class RandomShootingPlanner(PlannerBase):
             world_model, reward, action_spec, horizon=horizon, num_samples=num_samples, **kwargs
         )
 
-    def sample_noise(self) -> torch.Tensor:
-        """Uniform draws in ``[0, 1)`` of one call, shape ``[N - 1, H, A]``."""
-        return torch.rand(
-            (self.num_samples - 1, self.horizon, self.action_dim),
-            generator=self.generator,
-            device=self.action_low.device,
+    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
+        """Uniform draws in ``[0, 1)`` of one call, shape ``[*B, N - 1, H, A]``."""
+        return self.random_draws(
+            batch_shape, self.num_samples - 1, self.horizon, self.action_dim, uniform=True
         )
 
     def _optimize(
-        self, observation: torch.Tensor, plan: torch.Tensor, noise: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        plan: torch.Tensor,
+        last_action: torch.Tensor,
+        noise: torch.Tensor,
     ) -> torch.Tensor:
         uniform = self.action_low + (self.action_high - self.action_low) * noise
-        candidates = torch.cat(
-            [plan.unsqueeze(-3), uniform.expand(*plan.shape[:-2], *uniform.shape)], dim=-3
-        )
+        candidates = torch.cat([plan.unsqueeze(-3), uniform], dim=-3)  # [*B, N, H, A]
         best = self.returns(observation, candidates).argmax(dim=-1)
         return torch.take_along_dim(candidates, best[..., None, None, None], dim=-3).squeeze(-3)
