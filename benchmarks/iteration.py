@@ -35,11 +35,11 @@ from omegaconf import OmegaConf
 from pddm_torchrl.checkpoint import save_checkpoint
 from pddm_torchrl.envs import make_reward
 from pddm_torchrl.loop import (
-    collect_random,
     make_batched_env,
     make_buffer,
     make_model,
     make_planner,
+    make_random_collector,
 )
 from pddm_torchrl.models import fit
 
@@ -85,7 +85,17 @@ def main() -> None:
     planner = make_planner(planner_cfg, model, reward, env.action_spec)
 
     frames = max(args.fit_rows, args.steps * args.num_envs)
-    data = collect_random(env, frames).reshape(-1)
+    random_walk = {"speed_min": 0.05, "speed_max": 0.15, "hold": 2}  # the task's seed policy
+    seed_collector = make_random_collector(
+        "baoding",
+        {"direction": "ccw"},
+        random_walk,
+        -(-frames // BAODING["T"]),
+        BAODING["T"],
+        num_envs=args.num_envs,
+    )
+    data = next(iter(seed_collector)).reshape(-1)
+    seed_collector.shutdown()
     simulation_td = env.reset()
 
     def simulate():

@@ -53,11 +53,13 @@ def _positive(cfg: DictConfig, key: str, *, allow_zero: bool = False) -> None:
 
 def validate(cfg: DictConfig) -> None:
     """Fail fast, naming the key, on values the run cannot use."""
-    for key in ("random_rollouts", "num_envs", "task.rollouts_per_iteration"):
+    for key in ("random_rollouts", "random_rollout_length", "num_envs"):
         _positive(cfg, key)
-    for key in ("task.rollout_length", "planner.horizon", "planner.num_samples", "model.epochs"):
+    for key in ("task.rollouts_per_iteration", "task.rollout_length", "planner.horizon"):
         _positive(cfg, key)
-    for key in ("iterations", "eval_episodes"):
+    for key in ("planner.num_samples", "model.epochs"):
+        _positive(cfg, key)
+    for key in ("iterations", "eval_episodes", "random_rollouts_per_iteration"):
         _positive(cfg, key, allow_zero=True)
     if not isinstance(cfg.retain_freed_memory, bool):
         raise ValueError(

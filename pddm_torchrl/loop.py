@@ -19,7 +19,6 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
-from torchrl.envs.utils import RandomPolicy
 from tqdm import tqdm
 
 from pddm_torchrl.envs import make_env, make_reward
@@ -30,6 +29,7 @@ from pddm_torchrl.planners import (
     PlannerBase,
     RandomShootingPlanner,
 )
+from pddm_torchrl.policies import RandomWalkPolicy
 from pddm_torchrl.rewards import TaskReward
 
 PLANNERS: dict[str, type[PlannerBase]] = {
@@ -179,21 +179,38 @@ class CollectionProgress(TensorDictModuleBase):
         return tensordict
 
 
-def collect_random(env: EnvBase, frames: int) -> TensorDictBase:
-    """Rollouts of a uniform random policy (the seed data of Algorithm 1)."""
-    collector = Collector(
-        env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=frames
+def make_random_collector(
+    task: str, options: dict, policy_cfg: DictConfig, rollouts: int, length: int, num_envs: int
+) -> Collector:
+    """An endless collector of ``rollouts`` random-walk rollouts of ``length`` steps a batch.
+
+    The rollouts run in ``gcd(rollouts, num_envs)`` batched envs (each runs whole rollouts); an
+    env whose object drops restarts, so a batch always holds ``rollouts * length``
+    transitions. ``policy_cfg`` holds the :class:`~pddm_torchrl.policies.RandomWalkPolicy`
+    options (``speed_min``, ``speed_max``, ``hold``).
+    """
+    env = make_batched_env(task, options, math.gcd(rollouts, num_envs), length)
+    policy = RandomWalkPolicy(env.action_spec, **policy_cfg)
+    frames = rollouts * length
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        auto_register_policy_transforms=True,
     )
-    batch = next(iter(collector))
-    collector.shutdown()
-    return batch
 
 
 def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, float]:
-    """Return, length, success rate and drop rate of the complete episodes in a batch.
+    """Return, length, success rate, drop rate and the task's measures of the complete
+    episodes in a batch.
 
     An episode is complete when its last transition is ``done`` (a drop or the time limit);
-    success follows ``reward.episode_success`` (``docs/tasks.md``).
+    success follows ``reward.episode_success`` and the measures ``reward.episode_measures``
+    (e.g. baoding's rotation and turn90/turn180 success, the original code's score), taken
+    over the episode's observations from its first one on and averaged over the episodes
+    (``docs/tasks.md``).
     """
     trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
     mask = trajectories["collector", "mask"]
@@ -201,7 +218,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
     last = (lengths - 1).clamp_min(0)
     rows = torch.arange(len(lengths))
     complete = trajectories["next", "done"].squeeze(-1)[rows, last] & (lengths > 0)
-    returns, successes, drops, steps = [], [], [], []
+    returns, successes, drops, steps, measures = [], [], [], [], []
     for index in torch.nonzero(complete).flatten().tolist():
         length = int(lengths[index])
         steps.append(length)
@@ -210,14 +227,13 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         returns.append(float(episode["next", "reward"].sum()))
         successes.append(bool(reward.episode_success(episode["next", "observation"], terminated)))
         drops.append(bool(terminated.any()))
+        observations = torch.cat([episode["observation"][:1], episode["next", "observation"]])
+        started = torch.cat([torch.zeros_like(terminated[:1]), terminated])
+        measures.append(reward.episode_measures(observations, started))
+    names = list(dict.fromkeys(name for episode in measures for name in episode))
     if not returns:
-        return {
-            "episodes": 0,
-            "episode_reward": math.nan,
-            "episode_length": math.nan,
-            "success_rate": math.nan,
-            "drop_rate": math.nan,
-        }
+        nan = {"episode_reward", "episode_length", "success_rate", "drop_rate", *names}
+        return {"episodes": 0, **dict.fromkeys(sorted(nan), math.nan)}
     count = len(returns)
     return {
         "episodes": count,
@@ -225,6 +241,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         "episode_length": sum(steps) / count,
         "success_rate": sum(successes) / count,
         "drop_rate": sum(drops) / count,
+        **{name: sum(episode[name] for episode in measures) / count for name in names},
     }
 
 

@@ -27,7 +27,6 @@ from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import find_checkpoint, latest_run, load_checkpoint, save_checkpoint
 from pddm_torchrl.loop import (
     CollectionProgress,
-    collect_random,
     compute_dtype,
     episode_metrics,
     evaluate_episodes,
@@ -36,6 +35,7 @@ from pddm_torchrl.loop import (
     make_batched_env,
     make_buffer,
     make_collector,
+    make_random_collector,
     planner_ms_per_step,
     write_metrics_csv,
 )
@@ -71,16 +71,27 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
 def main(cfg: DictConfig) -> None:
     configuration.require_task(cfg)
     configuration.apply_profile(cfg, HydraConfig.get().overrides.task)
-    run_dir, cfg, resuming = resolve_run(cfg)
-    configuration.validate(cfg)
+    hydra_dir = pathlib.Path(cfg.run_dir)  # made by Hydra before the config is read
+    try:
+        run_dir, cfg, resuming = resolve_run(cfg)
+        configuration.validate(cfg)
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+        task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
+        # Built before anything is written: bad task options or planner settings stop here.
+        reward, model, planner = make_agent(cfg, task, options)
+        random_collector = functools.partial(
+            make_random_collector, task, options, cfg.random_policy, num_envs=cfg.num_envs
+        )
+        K = cfg.random_rollouts_per_iteration
+        extra_random = random_collector(K, T) if K else None
+    finally:
+        if hydra_dir.is_dir() and not any(hydra_dir.iterdir()):
+            hydra_dir.rmdir()
     if cfg.retain_freed_memory:
         retain_freed_memory()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
 
-    task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
     R = cfg.task.rollouts_per_iteration
     env_fn = functools.partial(
         make_batched_env,
@@ -90,11 +101,11 @@ def main(cfg: DictConfig) -> None:
         T,
         cfg.collector.env_batch,
     )
-    reward, model, planner = make_agent(cfg, task, options)
     optimizer = make_optimizer(model, cfg.model.lr)
     augment = make_augmentation(cfg.model.augment)
     fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
     dataset = make_buffer(capacity=cfg.buffer_size)
+    run_dir.mkdir(parents=True, exist_ok=True)
     logger = get_logger(
         cfg.logger.backend,
         logger_name=str(run_dir),
@@ -107,22 +118,33 @@ def main(cfg: DictConfig) -> None:
     )
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
 
-    # Algorithm 1, line 1: the dataset D starts with rollouts of a random policy.
+    # Algorithm 1, line 1: the dataset D starts with rollouts of a random policy (the original
+    # code's random walk of the joint targets, and its numbers of rollouts and steps).
     if resuming:
         state = load_checkpoint(run_dir, model=model, buffer=dataset)
         optimizer.load_state_dict(state["optimizer"])
     else:
-        random_env = env_fn()
-        random_env.set_seed(cfg.seed)
-        dataset.extend(collect_random(random_env, cfg.random_rollouts * T).reshape(-1))
+        seed_collector = random_collector(cfg.random_rollouts, cfg.random_rollout_length)
+        seed_collector.set_seed(cfg.seed)
+        seed_data = next(iter(seed_collector))
+        seed_collector.shutdown()
+        dataset.extend(seed_data.reshape(-1))
         state = {"iteration": 0, "metrics": [], "wall_clock": 0.0}
+        state["seed_data"] = episode_metrics(seed_data, reward)
         state["optimizer"] = optimizer.state_dict()
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
+        print(
+            f"[{task}] seed data: {len(dataset)} random-walk steps, mean episode length "
+            f"{state['seed_data']['episode_length']:.1f} of {cfg.random_rollout_length}"
+        )
 
     policy = CollectionProgress(planner)  # a progress bar of env steps (in this process)
     collector = make_collector(cfg.collector, env_fn, policy, frames_per_batch=R * T)
     collector.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1))
     batches = iter(collector)
+    if extra_random is not None:
+        extra_random.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1) + 500)
+        random_batches = iter(extra_random)
     for iteration in range(state["iteration"] + 1, cfg.iterations + 1):
         start = time.perf_counter()
         # line 3: train the ensemble f_theta on D (normalizers refreshed from D).
@@ -147,9 +169,17 @@ def main(cfg: DictConfig) -> None:
         policy.close()
         dataset.extend(batch.reshape(-1))
         collected = time.perf_counter()
+        # The original code's addition: K more random rollouts every iteration.
+        if extra_random is not None:
+            random_batch = next(random_batches)
+            dataset.extend(random_batch.reshape(-1))
 
         metrics = {"iteration": iteration, "env_steps": len(dataset)}
         metrics.update(episode_metrics(batch, reward))
+        if extra_random is not None:
+            metrics["random_episode_length"] = episode_metrics(random_batch, reward)[
+                "episode_length"
+            ]
         if cfg.eval_episodes or cfg.video:
             evaluation = evaluate_episodes(
                 planner,
@@ -183,6 +213,8 @@ def main(cfg: DictConfig) -> None:
             f"{metrics['env_steps']} env steps, {state['wall_clock']:.0f} s"
         )
     collector.shutdown()
+    if extra_random is not None:
+        extra_random.shutdown()
 
 
 if __name__ == "__main__":

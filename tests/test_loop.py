@@ -22,6 +22,8 @@ def base_config(**task):
         {
             "iterations": 3,
             "random_rollouts": 2,
+            "random_rollout_length": 5,
+            "random_rollouts_per_iteration": 1,
             "num_envs": 2,
             "eval_episodes": 0,
             "retain_freed_memory": True,
@@ -62,6 +64,12 @@ def test_profile_applies_except_where_the_command_line_spoke():
         ("task.rollout_length", 0, "task.rollout_length must be a positive integer"),
         ("num_envs", 3, "multiple of num_envs"),
         ("iterations", -2, "iterations must be a non-negative integer"),
+        ("random_rollout_length", 0, "random_rollout_length must be a positive integer"),
+        (
+            "random_rollouts_per_iteration",
+            -1,
+            "random_rollouts_per_iteration must be a non-negative integer",
+        ),
         ("retain_freed_memory", "yes", "retain_freed_memory must be true or false"),
     ],
 )
@@ -86,6 +94,7 @@ def test_episode_metrics_count_complete_episodes_only():
     batch = TensorDict(
         {
             "collector": {"traj_ids": traj_ids},
+            "observation": torch.stack([valve_observation(e) for e in [2.0, *errors[:-1]]]),
             "next": {
                 "observation": torch.stack([valve_observation(e) for e in errors]),
                 "reward": torch.arange(5.0).unsqueeze(-1),
@@ -96,6 +105,7 @@ def test_episode_metrics_count_complete_episodes_only():
         batch_size=[5],
     )
     metrics = episode_metrics(batch, ValveReward())
+    assert metrics.pop("original_score") == pytest.approx(-(2.0 + 1.0 + 0.5 + 0.05) / 4)
     assert metrics == {
         "episodes": 1,
         "episode_reward": 3.0,

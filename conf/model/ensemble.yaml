@@ -8,4 +8,4 @@ lr: 1.0e-3
 fit_dtype: null            # null (float32) or bfloat16 (autocast matmuls, float32 weights)
 warm_start: false           # the paper retrains from scratch each iteration (its ablation: little difference)
 validation_fraction: 0.1
-augment: null               # null or swap_balls (baoding symmetry augmentation)
+augment: ${oc.select:task.augment,null}  # null or swap_balls (baoding symmetry augmentation; on in task/baoding.yaml)

@@ -4,6 +4,7 @@ overrides:
   iterations: 3
   random_rollouts: 4
   num_envs: 2
+  random_rollouts_per_iteration: 1
   task.rollouts_per_iteration: 2
   task.rollout_length: 40
   task.num_samples: 100

@@ -15,3 +15,10 @@ epochs: 40  # E
 # At 0.9 the planner dropped the balls as fast as random actions; 0.3 learned to hold them
 # (docs/results.md, "Baoding learning").
 noise_std: 0.3
+num_envs: 6  # envs batched into one planner call (R must be a multiple)
+# Seed data, not in the paper: the original code's random rollouts, a random walk of the joint
+# targets (pddm_torchrl/policies.py): 100 train + 50 validation rollouts of 30 steps, steps of 0.05-0.15 held 2.
+random_rollouts: 150
+random_rollout_length: 30
+random_policy: {speed_min: 0.05, speed_max: 0.15, hold: 2}
+augment: swap_balls  # the original code's ball-swap augmentation (always on there)

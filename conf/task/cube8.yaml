@@ -11,3 +11,9 @@ gamma: 50
 beta: 0.7
 ensemble_size: 3  # M
 epochs: 40  # E
+num_envs: 6  # envs batched into one planner call (R must be a multiple)
+# Seed data, not in the paper: the original code's random rollouts, a random walk of the joint
+# targets (pddm_torchrl/policies.py): 100 train + 50 validation rollouts of 30 steps, steps of 0.05-0.15 held 2.
+random_rollouts: 150
+random_rollout_length: 30
+random_policy: {speed_min: 0.05, speed_max: 0.15, hold: 2}

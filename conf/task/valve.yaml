@@ -14,3 +14,10 @@ epochs: 40  # E
 # Not in the paper (the original code used 0.9 everywhere): MPPI's noise std in normalized
 # action units. 0.3 holds the valve at the goal better (docs/results.md, "Valve learning").
 noise_std: 0.3
+num_envs: 4  # envs batched into one planner call (R must be a multiple)
+# Seed data, not in the paper: the original code's random rollouts, a random walk of the joint
+# targets (pddm_torchrl/policies.py): 50 train + 10 validation rollouts of 40 steps, steps of
+# 0.4-0.5 held 3 (the D'Claw's values).
+random_rollouts: 60
+random_rollout_length: 40
+random_policy: {speed_min: 0.4, speed_max: 0.5, hold: 3}
