@@ -107,12 +107,17 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
         ([], "No task selected: add \\+task=<name>"),
         (["+task=valve", "num_envs=3"], "multiple of num_envs"),
         (["+task=valve", "resume=/nonexistent/run"], "/nonexistent/run"),
+        (["+task=baoding", "task.options.max_joint_speed=-1"], "max_joint_speed"),
+        (["+task=valve", "planner.filter=median"], "filter must be 'noise' or 'action'"),
+        (["+task=cube", "task.random_policy.hold=0"], "hold must be a positive integer"),
     ],
 )
 def test_bad_configs_fail_fast_naming_the_key(overrides, message, tmp_path):
     result = train(*overrides, f"runs_root={tmp_path}", check=False, timeout=120)
     assert result.returncode != 0
     assert re.search(message, result.stderr + result.stdout)
+    written = [path for path in tmp_path.rglob("*") if path.is_file()]
+    assert not written, f"files written before the config was valid: {written}"
 
 
 def test_wandb_offline_run_creates_files(tmp_path):
