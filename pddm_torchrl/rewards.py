@@ -302,9 +302,9 @@ class BaodingReward(TaskReward):
         >>> import torch
         >>> reward = BaodingReward()
         >>> observation = torch.zeros(2, 40)
-        >>> observation[:, [26, 32]] = 0.232  # both balls at the targets' height
-        >>> observation[:, 30] = 0.01  # ball 2 is 1 cm from its target (0, 0, 0.232)
-        >>> observation[1, 26] = 0.1  # ball 1 fell 0.132 m below its target
+        >>> observation[:, [26, 32]] = 0.167  # both balls at the targets' height
+        >>> observation[:, 30] = 0.01  # ball 2 is 1 cm from its target (0, 0, 0.167)
+        >>> observation[1, 26] = 0.035  # ball 1 fell 0.132 m below its target
         >>> r, terminated = reward.compute(observation, torch.zeros(2, 24))
         >>> r[0], r[1]
         (tensor(-0.0500), tensor(-500.7100))
@@ -320,10 +320,12 @@ class BaodingReward(TaskReward):
     distance_weight = 5.0
     #: Penalty of a drop.
     drop_penalty = 500.0
-    #: Height (m, world z) of the targets: the mean height of the two ball centres at rest.
-    target_height = 0.232
-    #: A ball whose centre is below this height (m, world z; 8 cm below rest) has dropped.
-    drop_height = 0.15
+    #: Height (m, world z) of the targets: the height of the ball centres at rest against the
+    #: hooked fingers of the zero-action pose (0.1666-0.1670).
+    target_height = 0.167
+    #: A ball whose centre is below this height (m, world z; 6.7 cm below rest) has dropped: a
+    #: ball that falls from the hand lands on the table at z 0.029.
+    drop_height = 0.10
     #: A step succeeds when both balls are closer than this (m) to their targets.
     success_distance = 0.02
     #: An episode succeeds when at least this fraction of its steps succeed (and none dropped).

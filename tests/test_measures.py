@@ -9,7 +9,7 @@ from pddm_torchrl.envs import make_env
 from pddm_torchrl.rewards import BaodingReward, CubeReward, HandwritingReward, ValveReward
 
 CENTRE = (-0.015, -0.206)  # the targets' ellipse centre (m), docs/tasks.md
-HEIGHT = 0.232  # the target height (m)
+HEIGHT = 0.167  # the target height (m)
 
 
 def baoding_episode(ball_degrees, target_step_degrees=6.0, radius=0.028):
@@ -154,4 +154,4 @@ def test_env_rollout_with_zero_actions():
     assert all(math.isfinite(value) for value in measures.values())
     assert abs(measures["rotation"]) < 10.0
     assert measures["turn90"] == 0.0
-    assert -0.1 < measures["original_score"] < 0.0
+    assert -0.3 < measures["original_score"] < 0.0  # both balls within 15 cm of their targets

@@ -47,8 +47,14 @@ def toy_physics():
     return physics_from_spec(spec)
 
 
-def make_toy_env(seed=0):
-    return make_control_environment(toy_physics(), FallingBallTask(HeightReward(), seed), 0.1)
+def make_toy_env(seed=0, task_class=None, max_joint_speed=None):
+    task = (task_class or FallingBallTask)(HeightReward(), seed, max_joint_speed=max_joint_speed)
+    return make_control_environment(toy_physics(), task, 0.1)
+
+
+class KeyedTask(FallingBallTask):
+    zero_action_pose = {"slide": 0.5}
+    action_reach = 0.9
 
 
 @pytest.mark.parametrize(("action", "ctrl"), [(-1.0, -0.3), (1.0, 0.7), (0.0, 0.2), (3.0, 0.7)])
@@ -57,6 +63,59 @@ def test_action_maps_affinely_onto_ctrlrange_and_clips(action, ctrl):
     env.reset()
     env.step(np.array([action]))
     np.testing.assert_allclose(env.physics.data.ctrl, [ctrl], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("action", "ctrl"), [(-1.0, 0.5 - 0.9 * 0.8), (-0.5, 0.5 - 0.45 * 0.8), (0.0, 0.5), (1.0, 0.68)]
+)
+def test_keyed_zero_action_maps_piecewise_onto_each_side(action, ctrl):
+    env = make_toy_env(task_class=KeyedTask)
+    env.reset()
+    env.step(np.array([action]))
+    np.testing.assert_allclose(env.physics.data.ctrl, [ctrl], atol=1e-12)
+
+
+@pytest.mark.parametrize("task_class", [FallingBallTask, KeyedTask])
+def test_mapping_is_monotone_inside_ctrlrange_and_batched(task_class):
+    task = make_toy_env(task_class=task_class, max_joint_speed=2.0).task
+    actions = np.linspace(-1.5, 1.5, 301)[:, None]
+    positions = np.random.RandomState(0).uniform(-0.6, 1.0, size=(7, 1, 1))
+    ctrl = task.control_from_action(actions, positions)  # broadcast to [7, 301, 1]
+    assert ctrl.shape == (7, 301, 1)
+    assert (np.diff(ctrl, axis=1) >= 0).all()
+    assert (ctrl >= -0.3).all() and (ctrl <= 0.7).all()
+    for row in range(7):
+        for column in (0, 150, 300):
+            np.testing.assert_array_equal(
+                ctrl[row, column], task.control_from_action(actions[column], positions[row, 0])
+            )
+
+
+def test_a_step_moves_no_target_more_than_the_rate_limit_from_its_joint():
+    env = make_toy_env(max_joint_speed=1.5)  # 0.15 per 0.1 s step
+    free = make_toy_env(max_joint_speed=None)
+    env.reset()
+    random = np.random.RandomState(0)
+    for _ in range(30):
+        position = env.physics.named.data.qpos["slide"].copy()
+        action = random.choice([-1.0, 1.0], size=1)
+        if env.step(action).first():  # the ball fell: dm_control reset the episode
+            continue
+        target = env.physics.data.ctrl
+        if -0.3 <= position[0] <= 0.7:  # a joint outside ctrlrange gets the nearest end
+            assert (np.abs(target - position) <= 0.15 + 1e-12).all()
+        affine = free.task.control_from_action(action, position)
+        limited = np.clip(affine, position - 0.15, position + 0.15)
+        np.testing.assert_allclose(target, np.clip(limited, -0.3, 0.7))
+    free.reset()
+    free.step(np.ones(1))  # no limit: the whole range in one step
+    np.testing.assert_allclose(free.physics.data.ctrl, [0.7])
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("inf"), float("nan"), True, "3"])
+def test_bad_max_joint_speed_is_named(bad):
+    with pytest.raises(ValueError, match="max_joint_speed.*positive finite number.*None"):
+        FallingBallTask(HeightReward(), max_joint_speed=bad)
 
 
 def test_action_spec_is_unit_box():

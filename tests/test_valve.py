@@ -286,3 +286,11 @@ def test_control_timestep_option():
 def test_bad_control_timestep_is_named(bad):
     with pytest.raises(ValueError, match="control_timestep"):
         load(control_timestep=bad)
+
+
+def test_rate_limit_is_5_rad_per_s_over_the_control_step():
+    assert load(random=0).task.max_target_step == pytest.approx(0.75)
+    assert load(control_timestep=0.1, random=0).task.max_target_step == pytest.approx(0.5)
+    assert load(max_joint_speed=None, random=0).task.max_target_step is None
+    with pytest.raises(ValueError, match="max_joint_speed"):
+        load(max_joint_speed=-5.0)

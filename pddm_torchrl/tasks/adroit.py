@@ -4,7 +4,8 @@ The model files are read from the installed ``gymnasium-robotics`` package (loca
 importing it, which would register Gymnasium environments), never copied into this project.
 Task scenes start from the package's ``adroit_pen.xml`` scene with its pen (``Object``),
 its goal pen (``target``) and their site removed, and add their own bodies with
-``mujoco.MjSpec``.
+``mujoco.MjSpec``. The two wrist actuators get the original PDDM code's position gain
+(:data:`WRIST_KP`); the fingers' gain 1 is the same in both models.
 """
 
 from __future__ import annotations
@@ -27,6 +28,15 @@ HAND_JOINTS = (
 )  # fmt: skip
 
 
+#: The wrist actuators and their position gain (N m / rad) in the original PDDM code's hand
+#: model (gymnasium-robotics' Adroit uses 10).
+WRIST_ACTUATORS = ("A_WRJ1", "A_WRJ0")
+WRIST_KP = 5.0
+#: The fastest (rad/s) a hand joint's position target may lead the joint: the original code's
+#: velocity bound of the cube and Baoding tasks (the ``max_joint_speed`` default).
+MAX_JOINT_SPEED = 3.0
+
+
 def adroit_asset_dir() -> pathlib.Path:
     """The ``adroit_hand`` asset folder of the installed gymnasium-robotics package."""
     found = importlib.util.find_spec("gymnasium_robotics")
@@ -45,12 +55,22 @@ def hand_scene_spec() -> mujoco.MjSpec:
     """The Adroit hand on its forearm with the table, lights and cameras, and no object.
 
     The palm faces up; the pen scene placed its object at about ``(0, -0.2, 0.25)`` (world
-    frame), just above the palm. Compile it after adding task bodies.
+    frame), just above the palm. The wrist actuators' gain is :data:`WRIST_KP`. Compile it
+    after adding task bodies.
+
+    Examples:
+        >>> model = hand_scene_spec().compile()
+        >>> model.actuator("A_WRJ0").gainprm[0], model.actuator("A_WRJ0").biasprm[1]
+        (np.float64(5.0), np.float64(-5.0))
     """
     spec = mujoco.MjSpec.from_file(str(adroit_asset_dir() / "adroit_pen.xml"))
     for name in ("Object", "target"):
         spec.delete(spec.body(name))
     spec.delete(spec.site("eps_ball"))
+    for name in WRIST_ACTUATORS:
+        actuator = spec.actuator(name)
+        actuator.gainprm[0] = WRIST_KP
+        actuator.biasprm[1] = -WRIST_KP
     return spec
 
 

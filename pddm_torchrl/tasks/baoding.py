@@ -5,7 +5,8 @@ Two free balls (radius 0.028 m, mass 0.043 kg) lie in the upturned palm of the A
 two targets move on one ellipse above the palm, half a turn apart, one turn every 60 control
 steps (6 s), counter-clockwise seen from above (``direction="ccw"``, the training task) or
 clockwise (``direction="cw"``, for model repurposing at evaluation). Every episode starts from
-the same rest state (hand at the zero action's pose, balls settled in the palm) with the balls
+the same rest state (hand at the zero action's pose, the original code's keyframe: palm tilted
+towards the fingers, fingers hooked; balls settled against the hooked fingers) with the balls
 nudged by a small random offset. The reward is :class:`~pddm_torchrl.rewards.BaodingReward`; a
 ball falling below its drop height ends the episode.
 
@@ -24,7 +25,12 @@ import torch
 from dm_control.rl import control
 
 from pddm_torchrl.rewards import BAODING_LAYOUT, BaodingReward
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, aim_first_camera, hand_scene_spec
+from pddm_torchrl.tasks.adroit import (
+    HAND_JOINTS,
+    MAX_JOINT_SPEED,
+    aim_first_camera,
+    hand_scene_spec,
+)
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
 
 #: Control timestep (s) of Table 2.
@@ -36,17 +42,38 @@ BALL_MASS = 0.043
 BALLS = ("ball1", "ball2")
 #: The mocap bodies that show the targets (visual only), in observation order.
 TARGET_MARKERS = ("target1", "target2")
+#: The zero action's joint targets (rad): the hand pose of the original code's Baoding keyframe
+#: (wrist WRJ0 -0.398, the palm tilted towards the fingers; the fingers' middle joints hooked
+#: at 1.11-1.25 rad). Its MFJ2 -0.136 and LFJ4 -0.022 lie past their actuators' ranges and act
+#: as 0 (as MuJoCo clamped them there).
+ZERO_ACTION_POSE = dict(
+    zip(
+        HAND_JOINTS,
+        (
+            0.0126, -0.398,
+            0.379, 0.0564, 1.167, 0.0407,
+            0.265, -0.136, 1.144, 0.045,
+            0.074, 0.139, 1.112, 0.234,
+            -0.022, -0.368, 0.0, 1.25, 0.152,
+            -0.021, 0.374, 0.0939, -0.126, -0.536,
+        ),
+        strict=True,
+    )
+)  # fmt: skip
+#: The fraction of the way from the zero action's target to each end of the actuator's range
+#: that an action of +-1 reaches (the original code's 0.9).
+ACTION_REACH = 0.9
 #: Control steps per turn of the targets.
 PERIOD_STEPS = 60
-#: Centre (m, world x and y) of the targets' ellipse: the midpoint of the two balls at rest
-#: (rounded to the millimetre).
-ELLIPSE_CENTRE = (-0.015, -0.206)
-#: Semi-axes (m) of the ellipse across the palm (world x) and along it (world y).
-ELLIPSE_SEMI_AXES = (0.03, 0.04)
-#: Angle (rad, from world +x) on the ellipse of ball 1's target at step 0: ball 1 rests on the
-#: wrist and little-finger side, ball 2 (half a turn ahead) on the finger and thumb side, so at
-#: step 0 each target lies within 1 cm of its ball at rest.
-START_ANGLE = -2.0 * math.pi / 3
+#: Centre (m, world x and y) of the targets' ellipse, and its semi-axes across the palm (world
+#: x) and along it (world y): the original code's palm-frame ellipse (centre 0.005 m across
+#: and 0.055 m along the palm, 0.07 m above it; semi-axes 0.02 and 0.036 m in the palm's plane)
+#: seen from above with the hand at rest, rounded to the millimetre.
+ELLIPSE_CENTRE = (0.006, -0.188)
+ELLIPSE_SEMI_AXES = (0.02, 0.032)
+#: Angle (rad, from world +x) on the ellipse of ball 1's target at step 0, the original
+#: code's: ball 1 rests on the little-finger side, so its target is the nearest one to it.
+START_ANGLE = 3.0 * math.pi / 4
 #: Rotation sign of each ``direction`` option, seen from above (from world ``+z``).
 DIRECTIONS = {"ccw": 1.0, "cw": -1.0}
 #: Seconds of simulation with the zero action that let the balls settle into the rest state.
@@ -60,8 +87,8 @@ _CAMERA_POS = (-0.015, -0.356, 0.49)
 _CAMERA_TARGET = (-0.015, -0.356 + 0.258 * math.tan(math.pi / 6), 0.232)
 
 _BALL_COLOURS = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
-#: Height (m) above the target height at which the scene places the balls before they settle.
-_PLACEMENT_LIFT = 0.005
+#: Height (m, world z) at which the scene places the balls before they settle onto the hand.
+_PLACEMENT_HEIGHT = 0.237
 _MARKER_RADIUS = 0.008
 
 
@@ -136,15 +163,15 @@ def swap_balls(observation: torch.Tensor) -> torch.Tensor:
 def baoding_scene_spec() -> mujoco.MjSpec:
     """The Adroit hand scene with the two balls, the target markers and the task camera.
 
-    The balls start 5 mm above their step-0 targets at the target height; the markers are
-    small translucent spheres in the balls' colours that collide with nothing.
+    The balls start above their step-0 targets at :data:`_PLACEMENT_HEIGHT`, to settle onto
+    the hand; the markers are small translucent spheres in the balls' colours that collide
+    with nothing.
     """
     spec = hand_scene_spec()
-    height = BaodingReward.target_height
     for ball, marker, colour, (x, y) in zip(
         BALLS, TARGET_MARKERS, _BALL_COLOURS, target_positions(0), strict=True
     ):
-        body = spec.worldbody.add_body(name=ball, pos=[x, y, height + _PLACEMENT_LIFT])
+        body = spec.worldbody.add_body(name=ball, pos=[x, y, _PLACEMENT_HEIGHT])
         body.add_freejoint(name=ball)
         body.add_geom(
             type=mujoco.mjtGeom.mjGEOM_SPHERE,
@@ -152,7 +179,9 @@ def baoding_scene_spec() -> mujoco.MjSpec:
             mass=BALL_MASS,
             rgba=list(colour),
         )
-        target = spec.worldbody.add_body(name=marker, pos=[x, y, height], mocap=True)
+        target = spec.worldbody.add_body(
+            name=marker, pos=[x, y, BaodingReward.target_height], mocap=True
+        )
         target.add_geom(
             type=mujoco.mjtGeom.mjGEOM_SPHERE,
             size=[_MARKER_RADIUS, 0.0, 0.0],
@@ -164,31 +193,34 @@ def baoding_scene_spec() -> mujoco.MjSpec:
     return spec
 
 
-def settled_qpos(physics) -> np.ndarray:
+def settled_qpos(physics, task: PDDMTask) -> np.ndarray:
     """The rest state: the hand at the zero action's pose and the balls settled in the palm.
 
-    Starting from the scene's initial ball positions with every hand joint at its actuator's
-    mid-range target (the zero action), :data:`SETTLE_TIME` seconds are simulated with the
-    zero action. Returns ``qpos`` (shape ``[nq]``); ``physics`` is left in that state.
+    Starting from the scene's initial ball positions with every hand joint at its zero-action
+    target, :data:`SETTLE_TIME` seconds are simulated with the zero action, mapped as the
+    environment maps it (:meth:`~pddm_torchrl.tasks.base.PDDMTask.hold_zero_action` of the
+    configured ``task``). Returns ``qpos`` (shape ``[nq]``); ``physics`` is left in that state.
     """
-    model = physics.model
-    mid_range = model.actuator_ctrlrange.mean(axis=1)
     with physics.reset_context():
-        physics.data.qpos[model.jnt_qposadr[model.actuator_trnid[:, 0]]] = mid_range
-    physics.set_control(mid_range)
-    for _ in range(int(round(SETTLE_TIME / physics.timestep()))):
-        physics.step()
+        physics.data.qpos[task.actuator_qpos_indices] = task.zero_action_targets
+    task.hold_zero_action(physics, SETTLE_TIME)
     return physics.data.qpos.copy()
 
 
 class BaodingBalls(PDDMTask):
     """Rotate two Baoding balls in the palm of the Adroit hand (observation 40, action 24).
 
+    The rest state (:attr:`rest_qpos`, shape ``[nq]``) is computed by :func:`settled_qpos`
+    when the task is bound to its physics (:meth:`configure_actuators`).
+
     Args:
-        rest_qpos (np.ndarray): the rest state of :func:`settled_qpos`, shape ``[nq]``.
         direction (str): ``"ccw"`` (counter-clockwise seen from above, the training task) or
             ``"cw"``. Defaults to ``"ccw"``.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Keyword Args:
+        max_joint_speed (float or None): the targets' rate limit (rad/s, see
+            :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
 
     Examples:
         >>> import numpy as np
@@ -201,11 +233,20 @@ class BaodingBalls(PDDMTask):
         True
     """
 
-    def __init__(self, rest_qpos: np.ndarray, direction: str = "ccw", random=None):
+    zero_action_pose = ZERO_ACTION_POSE
+    action_reach = ACTION_REACH
+
+    def __init__(
+        self, direction: str = "ccw", random=None, *, max_joint_speed: float | None = None
+    ):
         direction_sign(direction)
-        super().__init__(BaodingReward(), random=random)
-        self.rest_qpos = np.array(rest_qpos, dtype=np.float64)
+        super().__init__(BaodingReward(), random=random, max_joint_speed=max_joint_speed)
         self.direction = direction
+
+    def configure_actuators(self, physics, control_timestep: float) -> None:
+        """Bind the action mapping (see the base class), then compute :attr:`rest_qpos`."""
+        super().configure_actuators(physics, control_timestep)
+        self.rest_qpos = settled_qpos(physics, self)
 
     def targets(self) -> np.ndarray:
         """The current targets' ``(x, y)``, shape ``[2, 2]`` (see :func:`target_positions`)."""
@@ -238,12 +279,18 @@ class BaodingBalls(PDDMTask):
         return [*pieces, *self.targets()]
 
 
-def load(*, direction: str = "ccw", random=None) -> control.Environment:
+def load(
+    *, direction: str = "ccw", max_joint_speed: float | None = MAX_JOINT_SPEED, random=None
+) -> control.Environment:
     """The Baoding-balls dm_control environment (control timestep 0.1 s, Table 2).
 
     Keyword Args:
         direction (str): the targets' rotation seen from above, ``"ccw"`` (the training task)
             or ``"cw"`` (model repurposing). Defaults to ``"ccw"``.
+        max_joint_speed (float or None): every control step keeps each joint's position
+            target within ``max_joint_speed * 0.1`` rad of the joint (rad/s, a positive finite
+            number). Defaults to 3, the original code's bound (0.3 rad per step); ``None``
+            switches the limit off.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Examples:
@@ -253,8 +300,8 @@ def load(*, direction: str = "ccw", random=None) -> control.Environment:
         >>> env.reset().observation["hand_qpos"].shape
         (24,)
     """
+    task = BaodingBalls(direction=direction, random=random, max_joint_speed=max_joint_speed)
     physics = physics_from_spec(baoding_scene_spec())
-    task = BaodingBalls(settled_qpos(physics), direction=direction, random=random)
     return make_control_environment(physics, task, CONTROL_TIMESTEP)
 
 

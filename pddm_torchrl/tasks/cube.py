@@ -22,7 +22,12 @@ import torch
 from dm_control.rl import control
 
 from pddm_torchrl.rewards import CubeReward, quaternion_to_rpy
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, aim_first_camera, hand_scene_spec
+from pddm_torchrl.tasks.adroit import (
+    HAND_JOINTS,
+    MAX_JOINT_SPEED,
+    aim_first_camera,
+    hand_scene_spec,
+)
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
 
 #: Control timestep (s) of Table 2.
@@ -41,6 +46,23 @@ POSITION_JITTER = 0.004
 YAW_JITTER = 0.1
 #: Seconds of simulation with the zero action that let the cube settle at reset.
 SETTLE_TIME = 1.0
+#: The zero action's joint targets (rad): the hand pose of the original code's cube keyframe
+#: (fingers curled round the cube, thumb across). Its THJ2 -0.262 and THJ1 -0.524 lie just
+#: past their actuators' ranges and act as -0.26 and -0.52 (as MuJoCo clamped them there).
+ZERO_ACTION_POSE = dict(
+    zip(
+        HAND_JOINTS,
+        (
+            0.0, 0.0,
+            0.31828, 0.212085, 1.06828, 0.45559,
+            0.16132, 0.1571, 0.699095, 0.61269,
+            -0.03052, 0.10997, 0.91118, 0.56556,
+            0.09074, -0.22236, 0.10997, 0.746225, 0.589125,
+            -0.71196, 0.477785, -0.262, -0.524, -0.80121,
+        ),
+        strict=True,
+    )
+)  # fmt: skip
 
 _QUARTER, _EIGHTH = math.pi / 2, math.pi / 4
 #: Goal orientations (roll, pitch, yaw in rad, see :func:`~pddm_torchrl.rewards.quaternion_to_rpy`)
@@ -146,17 +168,25 @@ def yaw_quaternion(yaw: float) -> np.ndarray:
 class CubeReorientation(PDDMTask):
     """Turn a cube in the palm of the Adroit hand to a goal orientation (observation 43, action 24).
 
+    The zero action holds the hand at :data:`ZERO_ACTION_POSE`; actions of ``-1`` and ``+1``
+    reach the ends of each actuator's range, as in the original code (see
+    :meth:`~pddm_torchrl.tasks.base.PDDMTask.control_from_action`).
+
     At every reset the goal is drawn uniformly from :data:`GOAL_SETS` ``[num_goals]``, the
-    hand is put at the zero action's pose (every joint at its actuator's mid-range target), the
-    cube is put in at :data:`DROP_IN_POSITION` with its ``x, y`` offset by
-    ``U(-4 mm, 4 mm)`` and its yaw by ``U(-0.1, 0.1)`` rad, and :data:`SETTLE_TIME` seconds are
-    simulated with the zero action so that the first observation shows the cube at rest (the
-    simulation clock is then set back to 0).
+    hand is put at the zero action's targets, the cube is put in at :data:`DROP_IN_POSITION`
+    with its ``x, y`` offset by ``U(-4 mm, 4 mm)`` and its yaw by ``U(-0.1, 0.1)`` rad, and
+    :data:`SETTLE_TIME` seconds are simulated with the zero action (mapped as every step maps
+    it, :meth:`~pddm_torchrl.tasks.base.PDDMTask.hold_zero_action`) so that the first
+    observation shows the cube at rest (the simulation clock is then set back to 0).
 
     Args:
         num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right, up,
             down). Defaults to 2.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Keyword Args:
+        max_joint_speed (float or None): the targets' rate limit (rad/s, see
+            :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
 
     Examples:
         >>> env = load(num_goals=8, random=0)
@@ -167,9 +197,11 @@ class CubeReorientation(PDDMTask):
         True
     """
 
-    def __init__(self, num_goals: int = 2, random=None):
+    zero_action_pose = ZERO_ACTION_POSE
+
+    def __init__(self, num_goals: int = 2, random=None, *, max_joint_speed: float | None = None):
         self.goal_options = goal_names(num_goals)
-        super().__init__(CubeReward(), random=random)
+        super().__init__(CubeReward(), random=random, max_joint_speed=max_joint_speed)
         self.goal_name = self.goal_options[0]
 
     @property
@@ -180,14 +212,12 @@ class CubeReorientation(PDDMTask):
     def sample_episode(self, physics) -> None:
         """Draw the goal, put the hand and the cube in place and let the cube settle."""
         self.goal_name = self.goal_options[self.random.randint(len(self.goal_options))]
-        mid_range = physics.model.actuator_ctrlrange.mean(axis=1)
-        physics.named.data.qpos[list(HAND_JOINTS)] = mid_range
+        physics.data.qpos[self.actuator_qpos_indices] = self.zero_action_targets
         offset = self.random.uniform(-POSITION_JITTER, POSITION_JITTER, size=2)
         yaw = self.random.uniform(-YAW_JITTER, YAW_JITTER)
         position = np.asarray(DROP_IN_POSITION) + np.array([*offset, 0.0])
         physics.named.data.qpos[CUBE] = np.concatenate([position, yaw_quaternion(yaw)])
-        physics.set_control(mid_range)
-        physics.step(int(round(SETTLE_TIME / physics.timestep())))
+        self.hold_zero_action(physics, SETTLE_TIME)
         physics.data.time = 0.0
 
     def observation_pieces(self, physics) -> list[np.ndarray]:
@@ -213,12 +243,18 @@ class CubeReorientation(PDDMTask):
         ]
 
 
-def load(*, num_goals: int = 2, random=None) -> control.Environment:
+def load(
+    *, num_goals: int = 2, max_joint_speed: float | None = MAX_JOINT_SPEED, random=None
+) -> control.Environment:
     """The cube-reorientation dm_control environment (control timestep 0.1 s, Table 2).
 
     Keyword Args:
         num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right,
             up, down). Defaults to 2.
+        max_joint_speed (float or None): every control step keeps each joint's position
+            target within ``max_joint_speed * 0.1`` rad of the joint (rad/s, a positive finite
+            number). Defaults to 3, the original code's bound (0.3 rad per step); ``None``
+            switches the limit off.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Examples:
@@ -228,7 +264,7 @@ def load(*, num_goals: int = 2, random=None) -> control.Environment:
         >>> env.reset().observation["cube_quaternion"].shape
         (4,)
     """
-    task = CubeReorientation(num_goals=num_goals, random=random)
+    task = CubeReorientation(num_goals=num_goals, random=random, max_joint_speed=max_joint_speed)
     physics = physics_from_spec(cube_scene_spec())
     return make_control_environment(physics, task, CONTROL_TIMESTEP)
 

@@ -53,6 +53,9 @@ JOINT_DAMPING = 0.1
 JOINT_ARMATURE = 0.001
 #: Position actuators: gain and control ranges (abduction, flexion).
 ACTUATOR_KP = 2.0
+#: The fastest (rad/s) a joint's position target may lead the joint: the original PDDM code's
+#: D'Claw velocity bound (the valve's ``max_joint_speed`` default).
+MAX_JOINT_SPEED = 5.0
 ABDUCTION_CTRLRANGE = (-0.48, 0.48)
 FLEXION_CTRLRANGE = (-1.57, 1.57)
 

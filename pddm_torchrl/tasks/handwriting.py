@@ -30,7 +30,7 @@ import numpy as np
 from dm_control.rl import control
 
 from pddm_torchrl.rewards import HandwritingReward
-from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
+from pddm_torchrl.tasks.adroit import HAND_JOINTS, MAX_JOINT_SPEED, hand_scene_spec
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
 
 #: Control timestep (s) of Table 2.
@@ -369,6 +369,10 @@ class Handwriting(PDDMTask):
         trajectory (str): ``"fixed"`` or ``"random"``. Defaults to ``"fixed"``.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
+    Keyword Args:
+        max_joint_speed (float or None): the targets' rate limit (rad/s, see
+            :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
+
     Examples:
         >>> import numpy as np
         >>> env = load(trajectory="fixed", random=0)
@@ -381,10 +385,16 @@ class Handwriting(PDDMTask):
     """
 
     def __init__(
-        self, rest_qpos: np.ndarray, start_xy: np.ndarray, trajectory: str = "fixed", random=None
+        self,
+        rest_qpos: np.ndarray,
+        start_xy: np.ndarray,
+        trajectory: str = "fixed",
+        random=None,
+        *,
+        max_joint_speed: float | None = None,
     ):
         check_trajectory(trajectory)
-        super().__init__(HandwritingReward(), random=random)
+        super().__init__(HandwritingReward(), random=random, max_joint_speed=max_joint_speed)
         self.rest_qpos = np.array(rest_qpos, dtype=np.float64)
         self.start_xy = np.array(start_xy, dtype=np.float64)
         self.trajectory = trajectory
@@ -425,13 +435,19 @@ class Handwriting(PDDMTask):
         ]
 
 
-def load(*, trajectory: str = "fixed", random=None) -> control.Environment:
+def load(
+    *, trajectory: str = "fixed", max_joint_speed: float | None = MAX_JOINT_SPEED, random=None
+) -> control.Environment:
     """The handwriting dm_control environment (control timestep 0.1 s, Table 2).
 
     Keyword Args:
         trajectory (str): ``"fixed"`` (the figure of eight, the paper's variant (a)) or
             ``"random"`` (a new random smooth stroke every episode, variant (b)'s training
             task). Defaults to ``"fixed"``.
+        max_joint_speed (float or None): every control step keeps each joint's position
+            target within ``max_joint_speed * 0.1`` rad of the joint (rad/s, a positive finite
+            number). Defaults to 3, the hand's bound in the original code's cube and Baoding
+            tasks (0.3 rad per step); ``None`` switches the limit off.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Examples:
@@ -444,7 +460,13 @@ def load(*, trajectory: str = "fixed", random=None) -> control.Environment:
     check_trajectory(trajectory)
     physics = physics_from_spec(handwriting_scene_spec())
     rest_qpos = settled_state(physics)
-    task = Handwriting(rest_qpos, tip_position(physics)[:2], trajectory=trajectory, random=random)
+    task = Handwriting(
+        rest_qpos,
+        tip_position(physics)[:2],
+        trajectory=trajectory,
+        random=random,
+        max_joint_speed=max_joint_speed,
+    )
     return make_control_environment(physics, task, CONTROL_TIMESTEP)
 
 

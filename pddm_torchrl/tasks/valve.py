@@ -18,6 +18,7 @@ from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_
 from pddm_torchrl.tasks.dclaw import (
     CLAW_JOINTS,
     GOAL_MARKER,
+    MAX_JOINT_SPEED,
     TIMESTEP,
     VALVE_JOINT,
     claw_valve_spec,
@@ -56,8 +57,15 @@ def sample_goal_angle(random: np.random.RandomState) -> float:
 class ValveTurning(PDDMTask):
     """Turn the valve to the goal angle with the 9-DoF D'Claw (observation 21, action 9).
 
+    The zero action is the middle of every actuator's range (all joints at 0), as in the
+    original code.
+
     Args:
         random (int, np.random.RandomState or None): seed or random state of the episodes.
+
+    Keyword Args:
+        max_joint_speed (float or None): the targets' rate limit (rad/s, see
+            :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
 
     Examples:
         >>> from pddm_torchrl.tasks.valve import load
@@ -67,8 +75,8 @@ class ValveTurning(PDDMTask):
         True
     """
 
-    def __init__(self, random=None):
-        super().__init__(ValveReward(), random=random)
+    def __init__(self, random=None, *, max_joint_speed: float | None = None):
+        super().__init__(ValveReward(), random=random, max_joint_speed=max_joint_speed)
         self.goal_angle = 0.0
 
     def sample_episode(self, physics) -> None:
@@ -90,13 +98,22 @@ class ValveTurning(PDDMTask):
         ]
 
 
-def load(*, control_timestep: float = CONTROL_TIMESTEP, random=None) -> control.Environment:
+def load(
+    *,
+    control_timestep: float = CONTROL_TIMESTEP,
+    max_joint_speed: float | None = MAX_JOINT_SPEED,
+    random=None,
+) -> control.Environment:
     """The valve-turning dm_control environment.
 
     Keyword Args:
         control_timestep (float): seconds per control step, a positive multiple of the
             physics timestep 0.0025 s. Defaults to 0.15 (Table 2); 0.1 matches the
             original code.
+        max_joint_speed (float or None): every control step keeps each joint's position
+            target within ``max_joint_speed * control_timestep`` rad of the joint (rad/s, a
+            positive finite number). Defaults to 5, the original code's bound (0.75 rad per
+            0.15 s step); ``None`` switches the limit off (the behaviour before it existed).
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Examples:
@@ -109,8 +126,9 @@ def load(*, control_timestep: float = CONTROL_TIMESTEP, random=None) -> control.
             f"control_timestep must be a positive multiple of {TIMESTEP} s (e.g. "
             f"{CONTROL_TIMESTEP}, Table 2, or 0.1, the original code), got {control_timestep}."
         )
+    task = ValveTurning(random=random, max_joint_speed=max_joint_speed)
     physics = physics_from_spec(claw_valve_spec())
-    return make_control_environment(physics, ValveTurning(random=random), control_timestep)
+    return make_control_environment(physics, task, control_timestep)
 
 
 #: The reward module of this task.
