@@ -1,4 +1,5 @@
-"""The learned dynamics of PDDM: a vectorized ensemble of MLPs, its normalizers and its fitting."""
+"""The world models of PDDM: the learned ensemble of MLPs (its normalizers and fitting) and the
+MuJoCo simulator itself (the ground truth)."""
 
 from pddm_torchrl.models.ensemble import (
     EnsembleDynamics,
@@ -14,16 +15,26 @@ from pddm_torchrl.models.fit import (
     train_epoch,
 )
 from pddm_torchrl.models.normalizer import Normalizer
+from pddm_torchrl.models.simulator import (
+    PhysicsState,
+    SimulatorDynamics,
+    physics_state,
+    with_physics_state,
+)
 
 __all__ = [
     "EnsembleDynamics",
     "EnsembleLinear",
     "EnsembleMLP",
     "Normalizer",
+    "PhysicsState",
+    "SimulatorDynamics",
     "SymmetryAugmentation",
     "evaluate",
     "fit",
     "frozen_weights",
     "make_optimizer",
+    "physics_state",
     "train_epoch",
+    "with_physics_state",
 ]
