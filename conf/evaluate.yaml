@@ -1,6 +1,12 @@
 # python recipes/evaluate.py run_dir=<a training run> [episodes=5] [episode_length=1000]
 #     [+task_options.direction=cw] [+planner.model_dtype=bfloat16] [video=true]
-run_dir: ???
+# python recipes/evaluate.py model=simulator +task=<name> [...]   # no training run
+defaults:
+  - model: null             # null: the run's model; simulator: the task's MuJoCo simulator
+  - _self_
+
+# A training run; the default is where `model=simulator +task=<name>` writes.
+run_dir: runs/simulator/${oc.select:task.name,no_task}
 episodes: 5
 episode_length: null        # null: the run's task.rollout_length
 task_options: {}            # merged over the run's task.eval_options (e.g. direction: cw)

@@ -57,8 +57,9 @@ def validate(cfg: DictConfig) -> None:
         _positive(cfg, key)
     for key in ("task.rollouts_per_iteration", "task.rollout_length", "planner.horizon"):
         _positive(cfg, key)
-    for key in ("planner.num_samples", "model.epochs"):
-        _positive(cfg, key)
+    _positive(cfg, "planner.num_samples")
+    if OmegaConf.select(cfg, "model.fit", default=True):  # the simulator fits nothing
+        _positive(cfg, "model.epochs")
     for key in ("iterations", "eval_episodes", "random_rollouts_per_iteration"):
         _positive(cfg, key, allow_zero=True)
     if not isinstance(cfg.retain_freed_memory, bool):

@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from tqdm import tqdm
 
 from pddm_torchrl.envs import make_env, make_reward
-from pddm_torchrl.models import EnsembleDynamics, SymmetryAugmentation
+from pddm_torchrl.models import EnsembleDynamics, SimulatorDynamics, SymmetryAugmentation
 from pddm_torchrl.planners import (
     CEMPlanner,
     FilteredMPPIPlanner,
@@ -43,17 +43,33 @@ ENV_BATCHES = {"serial": SerialEnv, "parallel": ParallelEnv}
 
 
 def make_batched_env(
-    task: str, options: dict, num_envs: int, rollout_length: int, env_batch: str = "serial"
+    task: str,
+    options: dict,
+    num_envs: int,
+    rollout_length: int,
+    env_batch: str = "serial",
+    env_transform=None,
 ) -> EnvBase:
     """``num_envs`` copies of ``make_env(task, max_episode_steps=rollout_length, **options)``
     batched into one env of batch size ``[num_envs]`` (so the planner plans them in one call).
+
+    ``env_transform`` (a callable returning a transform, optional) is appended to each copy,
+    e.g. the planner's ``make_tensordict_primer`` (with the simulator model it also writes
+    each env's physics state, which only a single env can do).
     """
     if env_batch not in ENV_BATCHES:
         raise ValueError(
             f"collector.env_batch must be one of {sorted(ENV_BATCHES)}, got {env_batch!r}."
         )
-    make_one = functools.partial(make_env, task, max_episode_steps=rollout_length, **options)
+    make_one = functools.partial(
+        _make_one_env, task, options, rollout_length, env_transform=env_transform
+    )
     return ENV_BATCHES[env_batch](num_envs, make_one)
+
+
+def _make_one_env(task: str, options: dict, rollout_length: int, env_transform=None) -> EnvBase:
+    env = make_env(task, max_episode_steps=rollout_length, **options)
+    return env if env_transform is None else env.append_transform(env_transform())
 
 
 def make_model(cfg: DictConfig, observation_dim: int, action_dim: int) -> EnsembleDynamics:
@@ -89,16 +105,30 @@ def compute_dtype(key: str, name: str | None) -> torch.dtype | None:
 
 def make_agent(
     cfg: DictConfig, task: str, options: dict
-) -> tuple[TaskReward, EnsembleDynamics, PlannerBase]:
-    """The reward, the ensemble (sized from the task's specs) and the planner of a run.
+) -> tuple[TaskReward, EnsembleDynamics | SimulatorDynamics, PlannerBase]:
+    """The reward, the world model and the planner of a run.
 
     ``cfg`` holds the run's ``model`` and ``planner`` groups; ``options`` are the task options.
+    The world model is the ensemble of ``cfg.model`` (sized from the task's specs), or, with
+    ``model.name: simulator`` (``conf/model/simulator.yaml``), the task's MuJoCo simulator
+    (:class:`~pddm_torchrl.models.SimulatorDynamics`, nothing to fit), planned with its
+    physics state (the planner's primer then also writes it into the env).
     """
     probe = make_env(task, **options)
-    observation_dim = probe.observation_spec["observation"].shape[-1]
     reward = make_reward(task)
-    model = make_model(cfg.model, observation_dim, probe.action_spec.shape[-1])
-    planner = make_planner(cfg.planner, model, reward, probe.action_spec)
+    planner_cfg = cfg.planner
+    if OmegaConf.select(cfg, "model.name", default="ensemble") == "simulator":
+        model = SimulatorDynamics(task, options, nthread=cfg.model.nthread)
+        planner_cfg = OmegaConf.create(
+            {
+                **OmegaConf.to_container(cfg.planner, resolve=True),
+                "model_state_key": model.state_key,
+            }
+        )
+    else:
+        observation_dim = probe.observation_spec["observation"].shape[-1]
+        model = make_model(cfg.model, observation_dim, probe.action_spec.shape[-1])
+    planner = make_planner(planner_cfg, model, reward, probe.action_spec)
     probe.close()
     return reward, model, planner
 
@@ -126,13 +156,15 @@ def make_collector(
 
     ``cfg.name``: ``single`` (one in-process :class:`~torchrl.collectors.Collector`) or
     ``multi_sync`` (:class:`~torchrl.collectors.MultiSyncCollector` over ``cfg.num_workers``
-    processes). Environments restart at each batch, so a batch holds whole rollouts.
+    processes). Environments restart at each batch, so a batch holds whole rollouts. The envs
+    of ``env_fn`` carry the policy's primer themselves (``make_batched_env``'s
+    ``env_transform``), so the collector adds no transform.
     """
     common = dict(
         frames_per_batch=frames_per_batch,
         total_frames=-1,
         reset_at_each_iter=True,
-        auto_register_policy_transforms=True,
+        auto_register_policy_transforms=False,
     )
     if cfg.name == "single":
         return Collector(env_fn, policy, **common)
@@ -142,11 +174,14 @@ def make_collector(
 
 
 class CollectionProgress(TensorDictModuleBase):
-    """A policy wrapper that advances a tqdm bar by the number of env steps of each call.
+    """A policy wrapper that advances a tqdm bar by the number of env steps of each call and
+    times the calls.
 
-    :meth:`start` opens a bar for one batch and :meth:`close` ends it; outside a batch, and
-    in the copies that worker processes of a multi-process collector receive (the bar is not
-    pickled), calls are passed through silently.
+    :meth:`start` opens a bar for one batch and :meth:`close` ends it, returning the mean
+    wall-clock milliseconds of the batch's policy calls (one call plans every env of the batch
+    for one step); outside a batch, and in the copies that worker processes of a
+    multi-process collector receive (the bar is not pickled), calls are passed through
+    silently and :meth:`close` returns ``nan``.
 
     Args:
         policy (TensorDictModuleBase): the wrapped policy (its primer and weights are found by
@@ -160,22 +195,29 @@ class CollectionProgress(TensorDictModuleBase):
         self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
         self.desc = desc
         self._bar = None
+        self._calls, self._seconds = 0, 0.0
 
     def start(self, total: int) -> None:
         self._bar = tqdm(total=total, desc=self.desc, unit="step")
+        self._calls, self._seconds = 0, 0.0
 
-    def close(self) -> None:
+    def close(self) -> float:
         if self._bar is not None:
             self._bar.close()
         self._bar = None
+        return 1000.0 * self._seconds / self._calls if self._calls else math.nan
 
     def __getstate__(self):
         return {**super().__getstate__(), "_bar": None}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._bar is None:
+            return self.policy(tensordict)
+        start = time.perf_counter()
         tensordict = self.policy(tensordict)
-        if self._bar is not None:
-            self._bar.update(tensordict.numel())
+        self._seconds += time.perf_counter() - start
+        self._calls += 1
+        self._bar.update(tensordict.numel())
         return tensordict
 
 
@@ -243,20 +285,6 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         "drop_rate": sum(drops) / count,
         **{name: sum(episode[name] for episode in measures) / count for name in names},
     }
-
-
-def planner_ms_per_step(
-    planner: PlannerBase, observation_td: TensorDictBase, repeats: int = 3
-) -> float:
-    """Median wall-clock milliseconds of one planner call on a batch of env states."""
-    td = observation_td.clone()
-    td["is_init"] = torch.ones_like(td["is_init"])
-    timings = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        planner(td.clone())
-        timings.append(time.perf_counter() - start)
-    return 1000.0 * sorted(timings)[len(timings) // 2]
 
 
 def evaluate_episodes(

@@ -3,6 +3,12 @@
     python recipes/evaluate.py run_dir=runs/baoding/<run> episodes=5 episode_length=1000
     python recipes/evaluate.py run_dir=runs/baoding/<run> +task_options.direction=cw  # repurposing
     python recipes/evaluate.py run_dir=runs/valve/<run> +planner.model_dtype=bfloat16  # in bf16
+    python recipes/evaluate.py model=simulator +task=valve episodes=10  # the ground truth
+
+``model=simulator`` needs no training run: the planner of the training config
+(``conf/config.yaml`` with the same ``+task`` and ``model=simulator``) plans with the task's MuJoCo
+simulator (:class:`~pddm_torchrl.models.SimulatorDynamics`), the upper bound of the task;
+``run_dir`` then defaults to ``runs/simulator/<task>``.
 
 The model trained on the run's task is reused as is; ``task_options`` change the task at run
 time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
@@ -19,6 +25,7 @@ import pathlib
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from pddm_torchrl.checkpoint import find_checkpoint
@@ -31,13 +38,22 @@ def main(cfg: DictConfig) -> None:
     if cfg.retain_freed_memory:
         retain_freed_memory()
     run_dir = pathlib.Path(cfg.run_dir)
-    checkpoint = find_checkpoint(run_dir)
-    run = OmegaConf.load(checkpoint / "config.yaml")
+    simulator = "model" in cfg
+    if simulator:
+        if "task" not in cfg:
+            raise ValueError("model=simulator needs +task=<name> (see conf/task/).")
+        task_choice = HydraConfig.get().runtime.choices["task"]
+        run = hydra.compose("config", overrides=[f"+task={task_choice}", "model=simulator"])
+        run.task, run.model = cfg.task, cfg.model
+    else:
+        checkpoint = find_checkpoint(run_dir)
+        run = OmegaConf.load(checkpoint / "config.yaml")
     run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
     options = {**run.task.eval_options, **cfg.task_options}
     reward, model, planner = make_agent(run, task, options)
-    model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
+    if not simulator:
+        model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
     length = cfg.episode_length or run.task.rollout_length
     changes = {**options, **cfg.planner}
     name = "_".join([task, *(f"{key}-{value}" for key, value in changes.items()), f"T{length}"])

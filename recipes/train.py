@@ -36,7 +36,6 @@ from pddm_torchrl.loop import (
     make_buffer,
     make_collector,
     make_random_collector,
-    planner_ms_per_step,
     write_metrics_csv,
 )
 from pddm_torchrl.memory import retain_freed_memory
@@ -79,12 +78,13 @@ def main(cfg: DictConfig) -> None:
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
         task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
+        learned = OmegaConf.select(cfg, "model.fit", default=True)  # false: the simulator
         # Built before anything is written: bad task options or planner settings stop here.
         reward, model, planner = make_agent(cfg, task, options)
         random_collector = functools.partial(
             make_random_collector, task, options, cfg.random_policy, num_envs=cfg.num_envs
         )
-        K = cfg.random_rollouts_per_iteration
+        K = cfg.random_rollouts_per_iteration if learned else 0
         extra_random = random_collector(K, T) if K else None
     finally:
         if hydra_dir.is_dir() and not any(hydra_dir.iterdir()):
@@ -100,10 +100,12 @@ def main(cfg: DictConfig) -> None:
         cfg.num_envs // cfg.collector.get("num_workers", 1),
         T,
         cfg.collector.env_batch,
+        planner.make_tensordict_primer,  # the warm start (and the simulator's state) per env
     )
-    optimizer = make_optimizer(model, cfg.model.lr)
-    augment = make_augmentation(cfg.model.augment)
-    fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
+    if learned:
+        optimizer = make_optimizer(model, cfg.model.lr)
+        augment = make_augmentation(cfg.model.augment)
+        fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
     dataset = make_buffer(capacity=cfg.buffer_size)
     run_dir.mkdir(parents=True, exist_ok=True)
     logger = get_logger(
@@ -122,7 +124,10 @@ def main(cfg: DictConfig) -> None:
     # code's random walk of the joint targets, and its numbers of rollouts and steps).
     if resuming:
         state = load_checkpoint(run_dir, model=model, buffer=dataset)
-        optimizer.load_state_dict(state["optimizer"])
+        if learned:
+            optimizer.load_state_dict(state["optimizer"])
+    elif not learned:  # a perfect model needs no data
+        state = {"iteration": 0, "metrics": [], "wall_clock": 0.0, "optimizer": None}
     else:
         seed_collector = random_collector(cfg.random_rollouts, cfg.random_rollout_length)
         seed_collector.set_seed(cfg.seed)
@@ -148,25 +153,26 @@ def main(cfg: DictConfig) -> None:
     for iteration in range(state["iteration"] + 1, cfg.iterations + 1):
         start = time.perf_counter()
         # line 3: train the ensemble f_theta on D (normalizers refreshed from D).
-        losses = fit(
-            model,
-            dataset,
-            cfg.model.epochs,
-            cfg.model.batch_size,
-            cfg.model.lr,
-            warm_start=cfg.model.warm_start,
-            optimizer=optimizer,
-            validation_fraction=cfg.model.validation_fraction,
-            augment=augment,
-            compute_dtype=fit_dtype,
-        )
-        collector.update_policy_weights_()
+        if learned:
+            losses = fit(
+                model,
+                dataset,
+                cfg.model.epochs,
+                cfg.model.batch_size,
+                cfg.model.lr,
+                warm_start=cfg.model.warm_start,
+                optimizer=optimizer,
+                validation_fraction=cfg.model.validation_fraction,
+                augment=augment,
+                compute_dtype=fit_dtype,
+            )
+            collector.update_policy_weights_()
         fitted = time.perf_counter()
         # lines 4-9: R rollouts of T steps, planning with MPC on the model at every step;
         # line 10: append them to D.
         policy.start(total=R * T)
         batch = next(batches)
-        policy.close()
+        planner_ms = policy.close()
         dataset.extend(batch.reshape(-1))
         collected = time.perf_counter()
         # The original code's addition: K more random rollouts every iteration.
@@ -194,9 +200,10 @@ def main(cfg: DictConfig) -> None:
                 else None,
             )
             metrics.update({f"eval_{key}": value for key, value in evaluation.items()})
-        metrics["train_loss"] = float(losses["train_loss"][-1].mean())
-        metrics["validation_loss"] = float(losses["validation_loss"][-1].mean())
-        metrics["planner_ms_per_step"] = planner_ms_per_step(planner, batch[..., 0])
+        if learned:
+            metrics["train_loss"] = float(losses["train_loss"][-1].mean())
+            metrics["validation_loss"] = float(losses["validation_loss"][-1].mean())
+        metrics["planner_ms_per_step"] = planner_ms
         metrics["fit_seconds"] = fitted - start
         metrics["collect_seconds"] = collected - fitted
         state["wall_clock"] += time.perf_counter() - start
@@ -205,7 +212,7 @@ def main(cfg: DictConfig) -> None:
             logger.log_scalar(key, value, step=metrics["env_steps"])
         state["metrics"].append(metrics)
         write_metrics_csv(run_dir / "metrics.csv", state["metrics"])
-        state.update(iteration=iteration, optimizer=optimizer.state_dict())
+        state.update(iteration=iteration, optimizer=optimizer.state_dict() if learned else None)
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
         print(
             f"[{task}] iteration {iteration}: reward {metrics['episode_reward']:.1f}, "

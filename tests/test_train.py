@@ -57,6 +57,14 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
         assert len(videos) == 2 and all(video.stat().st_size > 0 for video in videos)
 
 
+def test_simulator_model_run_plans_with_the_physics_and_fits_nothing(tmp_path):
+    train("+task=valve", "model=simulator", "profile=tiny", f"runs_root={tmp_path}")
+    rows = read_metrics(only_run(tmp_path, "valve"))
+    assert [int(row["iteration"]) for row in rows] == [1, 2]
+    assert "train_loss" not in rows[0] and float(rows[0]["planner_ms_per_step"]) > 0
+    assert int(rows[0]["env_steps"]) == 2 * 5  # no seed data, no random rollouts
+
+
 def test_multi_sync_collector_run(tmp_path):
     train("+task=valve", "profile=tiny", "collector=multi_sync", f"runs_root={tmp_path}")
     rows = read_metrics(only_run(tmp_path, "valve"))
@@ -91,7 +99,7 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     rows = read_metrics(run_dir)
     assert [int(row["iteration"]) for row in rows] == list(range(1, done + 3))
     steps = [int(row["env_steps"]) for row in rows]
-    per_iteration = 2 * 8  # R rollouts of T steps
+    per_iteration = (2 + 1) * 8  # R planner rollouts and 1 random rollout (tiny) of T steps
     assert steps == [steps[0] + per_iteration * i for i in range(len(steps))]
     resumed = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=False)
     assert resumed["iteration"] == done + 2

@@ -1,4 +1,6 @@
 # Ensemble of M MLPs predicting normalized state deltas (paper, section 4.1 and appendix).
+name: ensemble
+fit: true                   # refit on D every iteration (model=simulator: nothing to fit)
 ensemble_size: ${task.ensemble_size}
 hidden_sizes: [500, 500]
 learn_variance: false
