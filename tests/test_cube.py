@@ -211,29 +211,3 @@ def test_camera_0_shows_the_cube(env):
     on_cube = np.isin(segmentation[..., 0], cube_geoms)
     assert env.physics.model.id2name(0, "camera") == cube.CAMERA
     assert on_cube.mean() > 0.05
-
-
-def test_zero_action_targets_the_original_keyframe_and_wrist_gain_is_5():
-    env = cube.load(random=0)
-    env.reset()
-    joints = env.physics.data.qpos[env.task.actuator_qpos_indices].copy()
-    env.step(np.zeros(24))
-    model = env.physics.model
-    low, high = model.actuator_ctrlrange.T
-    key = np.clip([cube.ZERO_ACTION_POSE[joint] for joint in HAND_JOINTS], low, high)
-    np.testing.assert_allclose(env.task.zero_action_targets, key)
-    np.testing.assert_allclose(env.physics.data.ctrl, np.clip(key, joints - 0.3, joints + 0.3))
-    assert env.task.action_reach == 1.0
-    for name in ("A_WRJ1", "A_WRJ0"):
-        assert model.actuator(name).gainprm[0] == 5.0 and model.actuator(name).biasprm[1] == -5.0
-    assert (model.actuator_gainprm[2:, 0] == 1.0).all()
-
-
-def test_unlimited_actions_follow_the_keyframe_map():
-    env = cube.load(random=0, max_joint_speed=None)
-    env.reset()
-    low, high = env.physics.model.actuator_ctrlrange.T
-    key = env.task.zero_action_targets
-    for action, end in ((1.0, high), (-1.0, low)):
-        env.step(np.full(24, action))
-        np.testing.assert_allclose(env.physics.data.ctrl, key + 1.0 * (end - key))

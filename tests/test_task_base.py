@@ -7,6 +7,8 @@ import torch
 
 from pddm_torchrl.observation import ObservationLayout
 from pddm_torchrl.rewards import TaskReward
+from pddm_torchrl.tasks import baoding, cube
+from pddm_torchrl.tasks.adroit import HAND_JOINTS
 from pddm_torchrl.tasks.base import (
     PDDMTask,
     look_at_quaternion,
@@ -177,3 +179,31 @@ def test_look_at_aims_the_camera_and_rejects_a_vertical_view():
     np.testing.assert_allclose(view_direction, [0.0, 1.0, 0.0], atol=1e-12)
     with pytest.raises(ValueError, match="straight up or down"):
         look_at_quaternion((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize(("module", "reach"), [(baoding, 0.9), (cube, 1.0)])
+def test_zero_action_targets_the_original_keyframe_and_wrist_gain_is_5(module, reach):
+    env = module.load(random=0)
+    env.reset()
+    joints = env.physics.data.qpos[env.task.actuator_qpos_indices].copy()
+    env.step(np.zeros(24))
+    model = env.physics.model
+    low, high = model.actuator_ctrlrange.T
+    key = np.clip([module.ZERO_ACTION_POSE[joint] for joint in HAND_JOINTS], low, high)
+    np.testing.assert_allclose(env.task.zero_action_targets, key)
+    np.testing.assert_allclose(env.physics.data.ctrl, np.clip(key, joints - 0.3, joints + 0.3))
+    assert env.task.action_reach == reach
+    for name in ("A_WRJ1", "A_WRJ0"):
+        assert model.actuator(name).gainprm[0] == 5.0 and model.actuator(name).biasprm[1] == -5.0
+    assert (model.actuator_gainprm[2:, 0] == 1.0).all()
+
+
+@pytest.mark.parametrize(("module", "reach"), [(baoding, 0.9), (cube, 1.0)])
+def test_unlimited_actions_follow_the_keyframe_map(module, reach):
+    env = module.load(random=0, max_joint_speed=None)
+    env.reset()
+    low, high = env.physics.model.actuator_ctrlrange.T
+    key = env.task.zero_action_targets
+    for action, end in ((1.0, high), (-1.0, low)):
+        env.step(np.full(24, action))
+        np.testing.assert_allclose(env.physics.data.ctrl, key + reach * (end - key))
