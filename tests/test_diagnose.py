@@ -1,0 +1,98 @@
+"""recipes/diagnose.py on a tiny training run, and its error function against the simulator."""
+
+import csv
+import functools
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from pddm_torchrl.diagnostics import block_errors, open_loop, simulator_step
+from pddm_torchrl.envs import make_env, make_reward
+from pddm_torchrl.models import SimulatorDynamics, with_physics_state
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODE_LENGTH = 3
+
+
+def run(script, *overrides, check=True):
+    return subprocess.run(
+        [sys.executable, script, *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=check,
+        timeout=300,
+    )
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.fixture(scope="module")
+def diagnosed_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    run("recipes/train.py", "+task=valve", "profile=tiny", f"runs_root={root}", "iterations=1")
+    (run_dir,) = (root / "valve").iterdir()
+    result = run(
+        "recipes/diagnose.py",
+        f"run_dir={run_dir}",
+        "episodes=1",
+        f"episode_length={EPISODE_LENGTH}",
+    )
+    return run_dir, result.stdout
+
+
+def test_diagnose_writes_errors_per_block_and_horizon_step(diagnosed_run):
+    run_dir, stdout = diagnosed_run
+    planner = OmegaConf.load(run_dir / "checkpoint" / "config.yaml").planner
+    out_dir = run_dir / "diagnostics"
+    name = f"valve_T{EPISODE_LENGTH}"
+    assert (out_dir / f"{name}.png").stat().st_size > 0
+    rows = read_csv(out_dir / f"{name}_error.csv")
+    blocks = make_reward("valve").layout.names
+    assert [(row["block"], int(row["horizon_step"])) for row in rows] == [
+        (block, step) for block in blocks for step in range(1, planner.horizon + 1)
+    ]
+    assert all(math.isfinite(float(row[key])) for row in rows for key in ("error", "disagreement"))
+    ess = read_csv(out_dir / f"{name}_ess.csv")
+    assert [int(row["step"]) for row in ess] == list(range(EPISODE_LENGTH))
+    assert all(1 - 1e-4 <= float(row["ess"]) <= planner.num_samples + 1e-3 for row in ess)
+    assert all(block in stdout for block in blocks) and "MPPI ESS" in stdout
+
+
+def test_diagnose_of_a_missing_run_fails_before_writing(tmp_path):
+    missing = tmp_path / "no_run"
+    result = run("recipes/diagnose.py", f"run_dir={missing}", check=False)
+    assert result.returncode != 0
+    assert f"Run directory {missing} does not exist" in result.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_simulator_predicts_itself_with_no_error():
+    """Two simulators open loop along the same plan, from 2 states of an episode: error ~0."""
+    env = with_physics_state(make_env("valve", seed=0))
+    layout = make_reward("valve").layout
+    model = functools.partial(simulator_step, SimulatorDynamics("valve"))
+    truth = functools.partial(simulator_step, SimulatorDynamics("valve"))  # a second instance
+    plan = 0.3 * torch.randn(4, 9, generator=torch.Generator().manual_seed(0))
+    data = env.reset()
+    for action in plan[:2]:
+        start = data.select("observation", "_physics_state")
+        predicted = open_loop(model, start, plan)
+        target = open_loop(truth, start, plan)["observation"]
+        error, disagreement = block_errors(layout, predicted["observation"].unsqueeze(-2), target)
+        assert error.shape == disagreement.shape == (len(plan), len(layout.names))
+        assert float(error.max()) < 1e-5 and float(disagreement.max()) == 0.0
+        moved = target.clone()
+        moved[:, layout.slice("valve_angle")] += 0.5  # the error is per block
+        error, _ = block_errors(layout, moved.unsqueeze(-2), target)
+        assert torch.allclose(error[:, layout.names.index("valve_angle")], torch.tensor(0.5))
+        assert float(error.sum()) == pytest.approx(0.5 * len(plan))
+        data = env.step(data.set("action", action))["next"]
