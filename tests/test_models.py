@@ -3,6 +3,8 @@
 import contextlib
 import copy
 import math
+import sys
+import warnings
 
 import pytest
 import torch
@@ -560,6 +562,56 @@ def test_fit_without_validation_reports_nan():
     )
     assert torch.isnan(losses["validation_loss"]).all()
     assert torch.isfinite(losses["train_loss"]).all()
+
+
+@pytest.fixture
+def fit_warns_again(monkeypatch):
+    """fit warns about dropped rows once a process: re-armed for the test."""
+    monkeypatch.setattr(sys.modules["pddm_torchrl.models.fit"], "_warned_non_finite", False)
+
+
+def test_fit_drops_non_finite_rows_and_warns_once(fit_warns_again):
+    rows = transitions(linear_system(), 300)
+    rows["action"][10, 2] = torch.nan
+    rows["next", "observation"][20, 0] = -torch.inf
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(300))
+    buffer.extend(rows)
+    model = make_model()
+    message = r"dropped 2 of 300 .*'action': 1, \('next', 'observation'\): 1"
+    with pytest.warns(UserWarning, match=message):
+        losses = fit(model, buffer, epochs=2, batch_size=100, progress=False)
+    assert losses["dropped_rows"] == 2
+    assert all(torch.isfinite(tensor).all() for tensor in model.state_dict().values())
+    assert torch.isfinite(losses["train_loss"]).all()
+    assert torch.isfinite(losses["validation_loss"]).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # once a process
+        assert fit(model, buffer, epochs=1, progress=False)["dropped_rows"] == 2
+
+
+def test_fit_rejects_data_without_a_finite_row():
+    rows = transitions(linear_system(), 10)
+    rows["observation"][:, 0] = torch.nan
+    with pytest.raises(ValueError, match="Every one of the 10 transitions"):
+        fit(make_model(), rows, epochs=1, progress=False)
+
+
+@pytest.mark.parametrize(
+    "corrupt, epoch", [(False, r"\d"), (True, "1")], ids=["huge_lr", "inf_weight"]
+)
+def test_diverging_fit_raises_naming_the_epoch(corrupt, epoch):
+    model = make_model()
+    if corrupt:
+        model.network[0].weight.data[0, 0, 0] = torch.inf  # kept by the warm start
+    with pytest.raises(RuntimeError, match=f"diverged in epoch {epoch} of 3"):
+        fit(
+            model,
+            transitions(linear_system(), 300),
+            epochs=3,
+            lr=1e-3 if corrupt else 1e10,
+            warm_start=corrupt,
+            progress=False,
+        )
 
 
 @pytest.mark.parametrize(

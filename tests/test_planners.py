@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import pathlib
+import warnings
 
 import pytest
 import torch
@@ -224,7 +225,9 @@ def test_action_filter_starts_from_the_box_centre_after_a_reset():
     planner = one_dim_mppi(beta=0.5, action_spec=Bounded(0.0, 1.0, shape=(1,)))
     previous_plan = torch.tensor([0.9, 0.2, 0.2]).reshape(1, 3, 1).expand(2, 3, 1)
     is_init = torch.tensor([[True], [False]])
-    _, plan = planner.plan_step(torch.zeros(2, 1), previous_plan, is_init, torch.zeros(2, 2, 3, 1))
+    _, plan, _ = planner.plan_step(
+        torch.zeros(2, 1), previous_plan, is_init, torch.zeros(2, 2, 3, 1)
+    )
     # without noise every candidate is the filtered mean: from the centre 0.5 after the reset,
     # else from the executed 0.9 over the shifted mean (0.2, 0.2, 0.2)
     assert torch.allclose(plan[0], torch.full((3, 1), 0.5))
@@ -262,6 +265,86 @@ def test_is_init_resets_exactly_the_reset_envs(name):
     reset = is_init.squeeze(-1)
     assert torch.equal(first[reset], second[reset])
     assert not torch.isclose(first[~reset], second[~reset]).all(dim=(-1, -2)).any()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf], ids=["nan", "inf"])
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_non_finite_previous_plan_plans_like_a_reset(name, bad):
+    observation = torch.full((3, DIM), 0.5)
+    previous = torch.rand(3, 5, DIM, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    corrupted = previous.clone()
+    corrupted[1, 2, 0] = bad
+
+    def plan_from(previous_plan, is_init):
+        planner = make_planner(name)
+        data = TensorDict(
+            observation=observation, is_init=is_init, _plan=previous_plan, batch_size=[3]
+        )
+        return planner(data)
+
+    planned = plan_from(corrupted, torch.zeros(3, 1, dtype=torch.bool))
+    expected = plan_from(previous, torch.tensor([[False], [True], [False]]))
+    assert torch.isfinite(planned["action"]).all()
+    torch.testing.assert_close(planned["action"], expected["action"], rtol=0, atol=0)
+    torch.testing.assert_close(planned["next", "_plan"], expected["next", "_plan"], rtol=0, atol=0)
+
+
+def test_planner_without_primer_warns_once_per_planner():
+    data = TensorDict(observation=torch.ones(2, DIM), batch_size=[2])
+
+    def primer_warnings(planner, calls):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for _ in range(calls):
+                planner(data.clone())
+        return [w for w in caught if "make_tensordict_primer()" in str(w.message)]
+
+    planner = make_planner("mppi")
+    assert len(primer_warnings(planner, 3)) == 1
+    assert not primer_warnings(planner, 1)
+    assert len(primer_warnings(make_planner("mppi"), 1)) == 1
+    primed = make_planner("mppi")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        make_env(primed, batch_size=(2,)).rollout(3, primed)
+    assert not [w for w in caught if "make_tensordict_primer()" in str(w.message)]
+
+
+def nan_where_first_coordinate_is_positive(observation, action):
+    """Point mass whose every prediction is NaN from a state with a positive first coordinate."""
+    step = observation + DT * action
+    return torch.where(observation[..., :1] > 0, torch.nan, step)
+
+
+@pytest.mark.parametrize(
+    "compile", [False, {"backend": "eager", "fullgraph": True}], ids=["eager", "compiled"]
+)
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_steps_whose_candidates_all_fail_are_counted(name, compile):
+    planner_class, options = PLANNERS[name]
+    model = TensorDictModule(
+        nan_where_first_coordinate_is_positive,
+        ["observation", "action"],
+        [("next", "observation")],
+    )
+    planner = planner_class(
+        model,
+        make_reward(),
+        Bounded(-1.0, 1.0, shape=(DIM,)),
+        horizon=3,
+        compile=compile,
+        **options,
+    )
+    assert "failed_steps" not in planner.state_dict()
+    observation = torch.tensor([[1.0, 0.5], [-1.0, 0.5], [0.5, -1.0]])
+    for _ in range(2):
+        data = planner(TensorDict(observation=observation, batch_size=[3]))
+        assert torch.isfinite(data["action"]).all()
+    assert planner.failed_steps.dtype == torch.long
+    assert planner.failed_steps.item() == 4  # envs 0 and 2, twice
+    planner.failed_steps.zero_()
+    planner(TensorDict(observation=-observation.abs(), batch_size=[3]))
+    assert planner.failed_steps.item() == 0
 
 
 class RecordingPointMass(PointMass):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -12,6 +13,9 @@ from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from pddm_torchrl.models.ensemble import EnsembleDynamics
+
+# fit warns about dropped transitions once a process, at the first drop
+_warned_non_finite = False
 
 
 class SymmetryAugmentation:
@@ -89,11 +93,14 @@ def fit(
 
     The rows (``model.in_keys`` and ``model.out_keys``, i.e. ``"observation"``, ``"action"``
     and ``("next", "observation")`` in TorchRL's layout) are read from a replay buffer or a
-    tensordict and split at random into a training and a validation set. ``augment`` is applied
-    to the training rows, the normalizer statistics are refreshed from them, and the weights are
-    re-initialized unless ``warm_start``. Each epoch is one pass over the training rows in which
-    every member follows its own random order, so the members see different minibatches (the
-    paper's ensemble); all members take each gradient step in one vectorized computation.
+    tensordict; rows with a NaN or infinite entry are dropped (counted in the result; the first
+    drop of the process warns) and the others split at random into a training and a validation
+    set. ``augment`` is applied to the training rows, the normalizer statistics are refreshed
+    from them, and the weights are re-initialized unless ``warm_start``. Each epoch is one pass
+    over the training rows in which every member follows its own random order, so the members
+    see different minibatches (the paper's ensemble); all members take each gradient step in one
+    vectorized computation. After each epoch the training loss and the weights are checked to
+    be finite (one host synchronization an epoch).
 
     Args:
         model (EnsembleDynamics): the ensemble, fitted in place.
@@ -122,8 +129,14 @@ def fit(
 
     Returns:
         TensorDict of batch size ``[epochs]``: ``"train_loss"`` and ``"validation_loss"``, each
-        ``[epochs, E]`` (one loss per member, in normalized delta units); the validation loss is
-        NaN when ``validation_fraction`` is 0.
+        ``[epochs, E]`` (one loss per member, in normalized delta units; the validation loss is
+        NaN when ``validation_fraction`` is 0), and ``"dropped_rows"`` (int, non-tensor): the
+        number of transitions dropped for a NaN or infinite entry.
+
+    Raises:
+        ValueError: if no transition is finite.
+        RuntimeError: if the training loss or a weight is not finite after an epoch (the fit
+            diverged, e.g. for a learning rate too high); the message names the epoch.
 
     Examples:
         >>> import torch
@@ -135,13 +148,14 @@ def fit(
         >>> losses = fit(model, rows, epochs=2, batch_size=100, progress=False)
         >>> losses["train_loss"].shape
         torch.Size([2, 3])
+        >>> losses["dropped_rows"]
+        0
     """
     _check_fit_arguments(epochs, batch_size, validation_fraction)
     keys = (*model.in_keys, *model.out_keys)
     device = next(model.parameters()).device
-    train_rows, validation_rows = _split(
-        _transitions(data, keys).to(device), validation_fraction, generator
-    )
+    rows, dropped_rows = _finite_rows(_transitions(data, keys).to(device))
+    train_rows, validation_rows = _split(rows, validation_fraction, generator)
     if augment is not None:
         train_rows = _transitions(augment(train_rows), keys)
     train = [train_rows.get(key) for key in keys]
@@ -160,11 +174,16 @@ def fit(
         },
         batch_size=[epochs],
     )
+    losses.set_non_tensor("dropped_rows", dropped_rows)
     bar = tqdm(range(epochs), desc="fit", disable=not progress)
     for epoch in bar:
-        losses["train_loss"][epoch] = train_epoch(
-            model, optimizer, train, batch_size, generator, compute_dtype
-        )
+        train_loss = train_epoch(model, optimizer, train, batch_size, generator, compute_dtype)
+        if not _all_finite([train_loss, *model.parameters()]):
+            raise RuntimeError(
+                f"fit diverged in epoch {epoch + 1} of {epochs}: the training loss or a weight "
+                "of the model is not finite (try a lower learning rate)."
+            )
+        losses["train_loss"][epoch] = train_loss
         losses["validation_loss"][epoch] = evaluate(model, validation, batch_size)
         if progress:
             bar.set_postfix(
@@ -239,6 +258,41 @@ def _transitions(data: ReplayBuffer | TensorDictBase, keys: tuple[NestedKey, ...
             f"(TorchRL layout: observation, action, ('next', observation))."
         )
     return data.select(*keys).reshape(-1).to_tensordict()
+
+
+def _finite_rows(rows: TensorDict) -> tuple[TensorDict, int]:
+    """The rows ``[N]`` of ``rows`` whose every entry is finite, and the number of the others.
+
+    The first drop of the process warns, naming the number of rows and the offending keys.
+    """
+    non_finite = {
+        key: ~torch.isfinite(value).reshape(rows.shape[0], -1).all(-1)
+        for key, value in rows.items(include_nested=True, leaves_only=True)
+    }
+    dropped = torch.stack(list(non_finite.values())).any(0)
+    num_dropped = int(dropped.sum())
+    if num_dropped == 0:
+        return rows, 0
+    if num_dropped == rows.shape[0]:
+        raise ValueError(f"Every one of the {num_dropped} transitions has a non-finite entry.")
+    global _warned_non_finite
+    if not _warned_non_finite:
+        _warned_non_finite = True
+        counts = ", ".join(
+            f"{key!r}: {int(mask.sum())}" for key, mask in non_finite.items() if mask.any()
+        )
+        warnings.warn(
+            f"fit dropped {num_dropped} of {rows.shape[0]} transitions holding NaN or inf "
+            f"(rows per entry: {counts}); later drops in this process are not reported but "
+            "counted in fit's 'dropped_rows'.",
+            stacklevel=3,
+        )
+    return rows[~dropped], num_dropped
+
+
+def _all_finite(tensors: Iterable[torch.Tensor]) -> bool:
+    """Whether every element of ``tensors`` is finite, at one host synchronization."""
+    return bool(torch.stack([torch.isfinite(tensor).all() for tensor in tensors]).all())
 
 
 def _split(

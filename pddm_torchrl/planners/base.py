@@ -12,6 +12,7 @@ every collector backend.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase, unravel_key
@@ -61,6 +62,17 @@ def check_in_interval(name: str, value, low: float, high: float, *, open_low: bo
     return float(value)
 
 
+def all_failed(returns: torch.Tensor) -> torch.Tensor:
+    """Where every candidate failed (no finite return), bool ``[*B]``, from the returns
+    ``[*B, N]`` of :meth:`PlannerBase.returns`.
+
+    Examples:
+        >>> all_failed(torch.tensor([[-1.0, -math.inf], [-math.inf, -math.inf]]))
+        tensor([False,  True])
+    """
+    return ~torch.isfinite(returns).any(dim=-1)
+
+
 def _box_bounds(
     action_spec: TensorSpec, action_key: NestedKey
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -92,12 +104,14 @@ class PlannerBase(TensorDictModuleBase):
     At each call the planner reads the observation ``[*B, D]``, the previous plan
     ``[*B, H, A]`` (private key ``plan_key``, created by :meth:`make_tensordict_primer`) and
     ``is_init`` ``[*B, 1]``. The previous plan is shifted by one step (its last row repeated)
-    and reset to the centre of the action box wherever ``is_init`` is true; the subclass
-    optimizes it (:meth:`_optimize`, which also gets the previous plan's first row: the action
-    executed at the previous step); the planner writes the plan's first action under
-    ``action_key`` and the plan under ``("next", plan_key)``. Without ``is_init`` no
-    environment is reset (add :class:`~torchrl.envs.InitTracker` to the env); without a
-    previous plan every environment starts from the centre of the box.
+    and reset to the centre of the action box wherever ``is_init`` is true or the plan holds a
+    NaN or inf; the subclass optimizes it (:meth:`_optimize`, which also gets the previous
+    plan's first row: the action executed at the previous step); the planner writes the plan's
+    first action under ``action_key`` and the plan under ``("next", plan_key)``. Without
+    ``is_init`` no environment is reset (add :class:`~torchrl.envs.InitTracker` to the env);
+    without a previous plan every environment starts from the centre of the box, and the
+    first such call of a planner warns (the env lacks :meth:`make_tensordict_primer`, so the
+    planner never warm-starts).
 
     Sequences are scored by :meth:`returns`: the sum over the horizon of the predicted rewards
     (no discount), averaged over the ensemble members when the world model has a member
@@ -105,7 +119,8 @@ class PlannerBase(TensorDictModuleBase):
     step and every later step of the sequence score ``terminal_reward`` instead of the
     predicted reward, as in the paper's code (a fixed cost of 500 a step). Sequences whose
     return is not finite (the model produced NaN or inf) get the worst score, so the output is
-    always finite and inside the action spec. The world model's weights are taken as fixed for
+    always finite and inside the action spec. The environment steps in which every candidate
+    failed are counted in ``failed_steps``. The world model's weights are taken as fixed for
     the duration of a call (:meth:`plan_step` opens a :func:`~pddm_torchrl.models.frozen_weights`
     block, also when compiled, which lets :class:`~pddm_torchrl.models.EnsembleDynamics` build
     its inference weight layout once a call).
@@ -159,6 +174,14 @@ class PlannerBase(TensorDictModuleBase):
             The world model's ``make_env_transform()`` (the env transform writing the entry) is
             then part of :meth:`make_tensordict_primer`. Defaults to ``None`` (the world model
             reads the observation only).
+
+    Attributes:
+        failed_steps (Tensor): a long buffer of shape ``[]`` on the planner's device: the number
+            of environment steps, summed over the calls since construction or the last
+            ``failed_steps.zero_()``, in which every candidate failed (the world model
+            predicted NaN or inf for all of them), accumulated without host synchronization.
+            It is not in the ``state_dict``, and each process's copy of the planner counts its
+            own calls.
     """
 
     def __init__(
@@ -218,7 +241,9 @@ class PlannerBase(TensorDictModuleBase):
         self.action_dim = low.numel()
         self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
+        self.register_buffer("failed_steps", torch.zeros((), dtype=torch.long), persistent=False)
         self._compiled_step = None
+        self._warned_no_primer = False
 
     # ---- the action box ----
 
@@ -352,7 +377,7 @@ class PlannerBase(TensorDictModuleBase):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The previous plan shifted by one step (last row repeated) and the action executed
         at the previous step (the previous plan's first row), both reset to the centre of the
-        action box where ``is_init``.
+        action box where ``is_init`` or where the previous plan holds a NaN or inf.
 
         Args:
             previous_plan (Tensor): shape ``[*B, H, A]``.
@@ -362,6 +387,7 @@ class PlannerBase(TensorDictModuleBase):
             plan (Tensor, shape ``[*B, H, A]``) and last action (Tensor, shape ``[*B, A]``).
         """
         reset = is_init.reshape(*previous_plan.shape[:-2], 1, 1)
+        reset = reset | ~torch.isfinite(previous_plan).all(dim=(-2, -1), keepdim=True)
         previous_plan = torch.where(reset, self.action_center, previous_plan)
         shifted = torch.cat([previous_plan[..., 1:, :], previous_plan[..., -1:, :]], dim=-2)
         return shifted, previous_plan[..., 0, :]
@@ -404,10 +430,11 @@ class PlannerBase(TensorDictModuleBase):
         plan: torch.Tensor,
         last_action: torch.Tensor,
         noise: torch.Tensor,
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The optimized plan ``[*B, H, A]`` from the observation ``[*B, D]``, the warm start
         ``plan`` ``[*B, H, A]``, the last executed action ``[*B, A]`` (see
-        :meth:`warm_start`) and the draws ``noise`` of :meth:`sample_noise`."""
+        :meth:`warm_start`) and the draws ``noise`` of :meth:`sample_noise`, and where every
+        candidate failed, bool ``[*B]`` (:func:`all_failed`)."""
         raise NotImplementedError
 
     def plan_step(
@@ -416,7 +443,7 @@ class PlannerBase(TensorDictModuleBase):
         previous_plan: torch.Tensor,
         is_init: torch.Tensor,
         noise: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One control step on tensors: warm start, optimize, take the first action.
 
         The world model's weights are taken as fixed during the step (a
@@ -429,13 +456,14 @@ class PlannerBase(TensorDictModuleBase):
             noise (Tensor): the draws of :meth:`sample_noise`, shape ``[*B, ...]``.
 
         Returns:
-            action (Tensor, shape ``[*B, A]``) and plan (Tensor, shape ``[*B, H, A]``).
+            action (Tensor, shape ``[*B, A]``), plan (Tensor, shape ``[*B, H, A]``) and the
+            number of environments whose candidates all failed (long Tensor, shape ``[]``).
         """
         with frozen_weights():
             plan, last_action = self.warm_start(previous_plan, is_init)
-            plan = self._optimize(observation, plan, last_action, noise)
+            plan, failed = self._optimize(observation, plan, last_action, noise)
         plan = self.clip_to_box(plan)
-        return plan[..., 0, :], plan
+        return plan[..., 0, :], plan, failed.sum()
 
     def _plan_step_fn(self):
         if self.compile_options is False:
@@ -450,6 +478,14 @@ class PlannerBase(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         previous_plan = tensordict.get(self.plan_key, None)
         if previous_plan is None:
+            if not self._warned_no_primer:
+                self._warned_no_primer = True
+                warnings.warn(
+                    f"The planner's input has no previous plan {self.plan_key!r}, so it plans "
+                    "from the centre of the action box without warm start: append "
+                    "make_tensordict_primer() to the env. Warned once a planner.",
+                    stacklevel=2,
+                )
             previous_plan = self.action_center.expand(*batch_shape, self.horizon, self.action_dim)
         is_init = tensordict.get(self.is_init_key, None)
         if is_init is None:
@@ -466,7 +502,8 @@ class PlannerBase(TensorDictModuleBase):
                 batch_size=batch_shape,
             )
         noise = self.sample_noise(batch_shape)
-        action, plan = self._plan_step_fn()(observation, previous_plan, is_init, noise)
+        action, plan, failed = self._plan_step_fn()(observation, previous_plan, is_init, noise)
+        self.failed_steps += failed
         tensordict.set(self.action_key, action)
         tensordict.set(_next(self.plan_key), plan)
         return tensordict

@@ -8,7 +8,12 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import TensorSpec
 
-from pddm_torchrl.planners.base import PlannerBase, check_in_interval, check_positive_int
+from pddm_torchrl.planners.base import (
+    PlannerBase,
+    all_failed,
+    check_in_interval,
+    check_positive_int,
+)
 
 
 class CEMPlanner(PlannerBase):
@@ -23,6 +28,8 @@ class CEMPlanner(PlannerBase):
     executed action is the first step of the final mean. The paper's code used
     ``alpha = 1`` (no smoothing), 3 iterations and 20 elites, and stopped early once the
     variance fell below 0.001; here every call runs all iterations (no host synchronization).
+    An environment counts in ``failed_steps`` when every candidate of one of its iterations
+    failed.
 
     ``noise_std`` is in units of the half-width of the action box.
 
@@ -94,9 +101,10 @@ class CEMPlanner(PlannerBase):
             batch_shape, self.iterations, self.num_samples, self.horizon, self.action_dim
         )
 
-    def elites(self, observation: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
-        """The ``J`` best of the candidates ``[*B, N, H, A]``, shape ``[*B, J, H, A]``."""
-        best = self.returns(observation, candidates).topk(self.num_elites, dim=-1).indices
+    def elites(self, candidates: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
+        """The ``J`` candidates ``[*B, N, H, A]`` of highest ``returns`` ``[*B, N]``, shape
+        ``[*B, J, H, A]``."""
+        best = returns.topk(self.num_elites, dim=-1).indices
         return torch.take_along_dim(candidates, best[..., None, None], dim=-3)
 
     def refit(
@@ -115,10 +123,13 @@ class CEMPlanner(PlannerBase):
         plan: torch.Tensor,
         last_action: torch.Tensor,
         noise: torch.Tensor,
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         mean = plan
         var = (self.noise_std * self.action_half_range).square().expand_as(plan)
+        failed = torch.zeros(plan.shape[:-2], dtype=torch.bool, device=plan.device)
         for draws in noise.unbind(-4):  # [*B, N, H, A] per iteration
             candidates = self.clip_to_box(mean.unsqueeze(-3) + var.sqrt().unsqueeze(-3) * draws)
-            mean, var = self.refit(mean, var, self.elites(observation, candidates))
-        return mean
+            returns = self.returns(observation, candidates)
+            failed = failed | all_failed(returns)
+            mean, var = self.refit(mean, var, self.elites(candidates, returns))
+        return mean, failed

@@ -8,7 +8,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import TensorSpec
 
-from pddm_torchrl.planners.base import PlannerBase, check_in_interval
+from pddm_torchrl.planners.base import PlannerBase, all_failed, check_in_interval
 
 
 def filter_matrix(horizon: int, beta: float) -> torch.Tensor:
@@ -189,8 +189,7 @@ class FilteredMPPIPlanner(PlannerBase):
         A row without any finite return (every candidate failed) gets uniform weights.
         """
         weights = torch.softmax(self.gamma * returns, dim=-1)
-        feasible = torch.isfinite(returns).any(dim=-1, keepdim=True)
-        return torch.where(feasible, weights, 1.0 / returns.shape[-1])
+        return torch.where(all_failed(returns).unsqueeze(-1), 1.0 / returns.shape[-1], weights)
 
     def _optimize(
         self,
@@ -198,7 +197,8 @@ class FilteredMPPIPlanner(PlannerBase):
         plan: torch.Tensor,
         last_action: torch.Tensor,
         noise: torch.Tensor,
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         candidates = self.candidates(plan, last_action, noise)
-        weights = self.weights(self.returns(observation, candidates))
-        return torch.einsum("...n,...nha->...ha", weights, candidates)
+        returns = self.returns(observation, candidates)
+        plan = torch.einsum("...n,...nha->...ha", self.weights(returns), candidates)
+        return plan, all_failed(returns)

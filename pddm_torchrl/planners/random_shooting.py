@@ -6,7 +6,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import TensorSpec
 
-from pddm_torchrl.planners.base import PlannerBase
+from pddm_torchrl.planners.base import PlannerBase, all_failed
 
 
 class RandomShootingPlanner(PlannerBase):
@@ -75,8 +75,10 @@ class RandomShootingPlanner(PlannerBase):
         plan: torch.Tensor,
         last_action: torch.Tensor,
         noise: torch.Tensor,
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         uniform = self.action_low + (self.action_high - self.action_low) * noise
         candidates = torch.cat([plan.unsqueeze(-3), uniform], dim=-3)  # [*B, N, H, A]
-        best = self.returns(observation, candidates).argmax(dim=-1)
-        return torch.take_along_dim(candidates, best[..., None, None, None], dim=-3).squeeze(-3)
+        returns = self.returns(observation, candidates)
+        best = returns.argmax(dim=-1)
+        plan = torch.take_along_dim(candidates, best[..., None, None, None], dim=-3).squeeze(-3)
+        return plan, all_failed(returns)
