@@ -3,6 +3,7 @@
 # python recipes/evaluate.py model=simulator +task=<name> [...]   # no training run
 defaults:
   - model: null             # null: the run's model; simulator: the task's MuJoCo simulator
+  - override hydra/job_logging: none  # Hydra writes nothing: a mistyped run_dir stays absent
   - _self_
 
 # A training run; the default is where `model=simulator +task=<name>` writes.
@@ -16,7 +17,8 @@ video: true                 # mp4 of the first episode in <run_dir>/evaluation/
 retain_freed_memory: true   # glibc keeps freed blocks for reuse (pddm_torchrl/memory.py)
 
 hydra:
+  output_subdir: null
   run:
-    dir: ${run_dir}/evaluation
+    dir: .  # not ${run_dir}/evaluation: Hydra makes its run dir, evaluate.py writes its own files
   job:
     chdir: false

@@ -9,11 +9,16 @@ after composition instead, skipping every key the command line set.
 
 from __future__ import annotations
 
+import inspect
 import pathlib
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from pddm_torchrl.loop import PLANNERS
+
 CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
+#: Values of ``logger.backend`` (torchrl's ``get_logger``, as train.py calls it).
+LOGGER_BACKENDS = ("csv", "wandb", "tensorboard")
 
 
 def known_tasks(conf_dir: pathlib.Path = CONF_DIR) -> list[str]:
@@ -51,15 +56,49 @@ def _positive(cfg: DictConfig, key: str, *, allow_zero: bool = False) -> None:
         raise ValueError(f"{key} must be {kind} integer, got {value!r}.")
 
 
+def planner_keys(planner: type) -> set[str]:
+    """The config keys a planner class accepts: ``name`` and its keyword-only arguments.
+
+    The keyword-only arguments of the base classes count too, as far as each ``__init__``
+    passes ``**kwargs`` on.
+    """
+    keys = {"name"}
+    for cls in planner.__mro__:
+        parameters = inspect.signature(cls.__init__).parameters.values()
+        keys |= {p.name for p in parameters if p.kind is inspect.Parameter.KEYWORD_ONLY}
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+            break
+    return keys
+
+
 def validate(cfg: DictConfig) -> None:
     """Fail fast, naming the key, on values the run cannot use."""
-    for key in ("random_rollouts", "random_rollout_length", "num_envs"):
+    for key in ("random_rollouts", "random_rollout_length", "num_envs", "buffer_size"):
         _positive(cfg, key)
+    _positive(cfg, "seed", allow_zero=True)
     for key in ("task.rollouts_per_iteration", "task.rollout_length", "planner.horizon"):
         _positive(cfg, key)
     _positive(cfg, "planner.num_samples")
     if OmegaConf.select(cfg, "model.fit", default=True):  # the simulator fits nothing
         _positive(cfg, "model.epochs")
+        _positive(cfg, "model.batch_size")
+        if cfg.buffer_size < cfg.model.batch_size:
+            raise ValueError(
+                f"buffer_size ({cfg.buffer_size}) must be at least model.batch_size "
+                f"({cfg.model.batch_size}): the model is fitted on batches of the buffer."
+            )
+    if cfg.logger.backend not in LOGGER_BACKENDS:
+        raise ValueError(
+            f"logger.backend must be one of {list(LOGGER_BACKENDS)}, got {cfg.logger.backend!r}."
+        )
+    if cfg.planner.name in PLANNERS:  # an unknown name: make_agent lists the planners
+        accepted = planner_keys(PLANNERS[cfg.planner.name])
+        unknown = sorted(set(cfg.planner) - accepted)
+        if unknown:
+            raise ValueError(
+                f"unknown planner key(s) {unknown} for planner {cfg.planner.name!r}; "
+                f"accepted keys: {sorted(accepted)}."
+            )
     for key in ("iterations", "eval_episodes", "random_rollouts_per_iteration"):
         _positive(cfg, key, allow_zero=True)
     if not isinstance(cfg.retain_freed_memory, bool):
@@ -76,3 +115,10 @@ def validate(cfg: DictConfig) -> None:
             f"num_envs ({cfg.num_envs}) must be a multiple of collector.num_workers "
             f"({cfg.collector.num_workers})."
         )
+
+
+def validate_evaluation(cfg: DictConfig) -> None:
+    """Fail fast, naming the key, on ``conf/evaluate.yaml`` values evaluate.py cannot use."""
+    _positive(cfg, "episodes")
+    if cfg.episode_length is not None:
+        _positive(cfg, "episode_length")

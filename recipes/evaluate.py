@@ -28,13 +28,15 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from pddm_torchrl.checkpoint import find_checkpoint
+from pddm_torchrl import config as configuration
+from pddm_torchrl.checkpoint import find_checkpoint, load_weights
 from pddm_torchrl.loop import evaluate_episodes, make_agent
 from pddm_torchrl.memory import retain_freed_memory
 
 
 @hydra.main(config_path="../conf", config_name="evaluate", version_base=None)
 def main(cfg: DictConfig) -> None:
+    configuration.validate_evaluation(cfg)
     if cfg.retain_freed_memory:
         retain_freed_memory()
     run_dir = pathlib.Path(cfg.run_dir)
@@ -53,7 +55,7 @@ def main(cfg: DictConfig) -> None:
     options = {**run.task.eval_options, **cfg.task_options}
     reward, model, planner = make_agent(run, task, options)
     if not simulator:
-        model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
+        model.load_state_dict(load_weights(checkpoint / "model.pt"))
     length = cfg.episode_length or run.task.rollout_length
     changes = {**options, **cfg.planner}
     name = "_".join([task, *(f"{key}-{value}" for key, value in changes.items()), f"T{length}"])

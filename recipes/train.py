@@ -5,8 +5,9 @@
     python recipes/train.py -m +task=valve profile=quick planner.gamma=1,10   # Hydra sweep
     python recipes/train.py +task=valve resume=true           # continue the newest valve run
 
-Every run directory holds the resolved config, ``metrics.csv`` and an atomic checkpoint
-(``pddm_torchrl/checkpoint.py``) written after every iteration.
+Every run directory holds the resolved config, ``metrics.csv`` (rewritten after each
+checkpoint), a verified atomic checkpoint (``pddm_torchrl/checkpoint.py``) written after every
+iteration, and ``.lock``, held by the process training the run.
 """
 
 from __future__ import annotations
@@ -24,7 +25,13 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
 from pddm_torchrl import config as configuration
-from pddm_torchrl.checkpoint import find_checkpoint, latest_run, load_checkpoint, save_checkpoint
+from pddm_torchrl.checkpoint import (
+    find_checkpoint,
+    latest_run,
+    load_checkpoint,
+    lock_run,
+    save_checkpoint,
+)
 from pddm_torchrl.loop import (
     CollectionProgress,
     compute_dtype,
@@ -42,13 +49,13 @@ from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import fit, make_optimizer
 
 
-def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
+def resolve_run(cfg: DictConfig, command_line: list[str]) -> tuple[pathlib.Path, DictConfig, bool]:
     """The run directory, its config and whether it resumes a checkpointed run.
 
     ``resume=true`` picks the newest run of the task under ``runs_root``; a path picks that
     run. A resumed run keeps its saved config (the other settings of the command line are
-    ignored), except ``iterations`` (a run can be extended) and the process setting
-    ``retain_freed_memory``.
+    ignored), except ``iterations`` where ``command_line`` sets it (a run can be extended) and
+    the process setting ``retain_freed_memory``.
     """
     if cfg.resume is False:
         return pathlib.Path(cfg.run_dir), cfg, False
@@ -61,7 +68,8 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
             f"resume={cfg.resume}: the run in {run_dir} trained task {saved.task.name!r}, "
             f"not {cfg.task.name!r}."
         )
-    saved.iterations = cfg.iterations
+    if "iterations" in configuration.overridden_keys(command_line):
+        saved.iterations = cfg.iterations
     saved.retain_freed_memory = cfg.retain_freed_memory
     return run_dir, saved, True
 
@@ -69,10 +77,11 @@ def resolve_run(cfg: DictConfig) -> tuple[pathlib.Path, DictConfig, bool]:
 @hydra.main(config_path="../conf", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     configuration.require_task(cfg)
-    configuration.apply_profile(cfg, HydraConfig.get().overrides.task)
+    command_line = list(HydraConfig.get().overrides.task)
+    configuration.apply_profile(cfg, command_line)
     hydra_dir = pathlib.Path(cfg.run_dir)  # made by Hydra before the config is read
     try:
-        run_dir, cfg, resuming = resolve_run(cfg)
+        run_dir, cfg, resuming = resolve_run(cfg, command_line)
         configuration.validate(cfg)
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
@@ -108,6 +117,7 @@ def main(cfg: DictConfig) -> None:
         fit_dtype = compute_dtype("model.fit_dtype", cfg.model.fit_dtype)
     dataset = make_buffer(capacity=cfg.buffer_size)
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = lock_run(run_dir)  # noqa: F841 - held until the process ends
     logger = get_logger(
         cfg.logger.backend,
         logger_name=str(run_dir),
@@ -211,9 +221,10 @@ def main(cfg: DictConfig) -> None:
         for key, value in metrics.items():
             logger.log_scalar(key, value, step=metrics["env_steps"])
         state["metrics"].append(metrics)
-        write_metrics_csv(run_dir / "metrics.csv", state["metrics"])
         state.update(iteration=iteration, optimizer=optimizer.state_dict() if learned else None)
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
+        # After the checkpoint: metrics.csv never lists an iteration a resume would redo.
+        write_metrics_csv(run_dir / "metrics.csv", state["metrics"])
         print(
             f"[{task}] iteration {iteration}: reward {metrics['episode_reward']:.1f}, "
             f"success {metrics['success_rate']:.2f}, drops {metrics['drop_rate']:.2f}, "

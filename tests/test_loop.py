@@ -20,7 +20,9 @@ CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
 def base_config(**task):
     return OmegaConf.create(
         {
+            "seed": 0,
             "iterations": 3,
+            "buffer_size": 1000,
             "random_rollouts": 2,
             "random_rollout_length": 5,
             "random_rollouts_per_iteration": 1,
@@ -28,9 +30,10 @@ def base_config(**task):
             "eval_episodes": 0,
             "retain_freed_memory": True,
             "task": {"rollouts_per_iteration": 4, "rollout_length": 10, **task},
-            "planner": {"horizon": 7, "num_samples": 10},
-            "model": {"epochs": 2},
+            "planner": {"name": "mppi", "horizon": 7, "num_samples": 10},
+            "model": {"epochs": 2, "batch_size": 500},
             "collector": {"name": "single"},
+            "logger": {"backend": "csv"},
             "profile": {"overrides": {"task.rollout_length": 3, "planner.num_samples": 5}},
         }
     )
@@ -71,11 +74,21 @@ def test_profile_applies_except_where_the_command_line_spoke():
             "random_rollouts_per_iteration must be a non-negative integer",
         ),
         ("retain_freed_memory", "yes", "retain_freed_memory must be true or false"),
+        ("buffer_size", 5, r"buffer_size \(5\) must be at least model.batch_size \(500\)"),
+        ("buffer_size", 0, "buffer_size must be a positive integer"),
+        ("buffer_size", -1, "buffer_size must be a positive integer"),
+        ("seed", -1, "seed must be a non-negative integer"),
+        (
+            "logger.backend",
+            "foo",
+            r"logger.backend must be one of \['csv', 'wandb', 'tensorboard'\]",
+        ),
+        ("planner.gama", 5, r"unknown planner key\(s\) \['gama'\] for planner 'mppi'.*'gamma'"),
     ],
 )
 def test_validate_names_the_bad_key(key, value, message):
     cfg = base_config()
-    OmegaConf.update(cfg, key, value)
+    OmegaConf.update(cfg, key, value, force_add=True)
     with pytest.raises(ValueError, match=message):
         validate(cfg)
 
@@ -124,6 +137,7 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
     save_checkpoint(tmp_path, model=model, buffer=buffer, state={"iteration": 5}, config=config)
     assert find_checkpoint(tmp_path).name == "checkpoint"
     assert not (tmp_path / "checkpoint.tmp").exists() and not (tmp_path / "checkpoint.old").exists()
+    assert (tmp_path / "checkpoint.prev" / "COMPLETE").is_file()  # the fallback
 
     restored_model, restored_buffer = EnsembleDynamics(4, 2, hidden_sizes=(8,)), make_buffer(16)
     state = load_checkpoint(tmp_path, model=restored_model, buffer=restored_buffer)
@@ -136,6 +150,18 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         find_checkpoint(tmp_path / "checkpoint")
     with pytest.raises(ValueError, match="observation"):
         load_checkpoint(tmp_path, model=EnsembleDynamics(6, 2, hidden_sizes=(8,)), buffer=buffer)
-    (find_checkpoint(tmp_path) / "state.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(RuntimeError, match="Corrupt checkpoint"):
-        load_checkpoint(tmp_path, model=restored_model, buffer=restored_buffer)
+    for folder in ("checkpoint", "checkpoint.prev"):  # both damaged: nothing to fall back to
+        (tmp_path / folder / "state.pt").write_bytes(b"not a checkpoint")
+    with pytest.warns(UserWarning, match="using the previous checkpoint"):
+        with pytest.raises(RuntimeError, match="corrupt checkpoint: .*state.pt: size"):
+            load_checkpoint(tmp_path, model=restored_model, buffer=restored_buffer)
+
+
+def test_validate_accepts_the_planner_groups_and_a_small_simulator_buffer():
+    for planner in ("mppi", "cem", "random_shooting"):
+        with initialize_config_dir(str(CONF_DIR), version_base=None):
+            cfg = compose("config", ["+task=valve", f"planner={planner}"])
+        validate(cfg)
+    cfg = base_config()
+    cfg.model, cfg.buffer_size = {"fit": False}, 10  # nothing is fitted: no batch size
+    validate(cfg)

@@ -1,6 +1,7 @@
 """End-to-end runs of recipes/train.py and recipes/evaluate.py in tiny configurations."""
 
 import csv
+import fcntl
 import os
 import re
 import signal
@@ -118,6 +119,11 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
         (["+task=baoding", "task.options.max_joint_speed=-1"], "max_joint_speed"),
         (["+task=valve", "planner.filter=median"], "filter must be 'noise' or 'action'"),
         (["+task=cube", "task.random_policy.hold=0"], "hold must be a positive integer"),
+        (["+task=valve", "buffer_size=5"], r"buffer_size \(5\) must be at least model.batch_size"),
+        (["+task=valve", "buffer_size=0"], "buffer_size must be a positive integer"),
+        (["+task=valve", "seed=-1"], "seed must be a non-negative integer"),
+        (["+task=valve", "logger.backend=foo"], "logger.backend must be one of"),
+        (["+task=valve", "+planner.gama=5"], r"unknown planner key\(s\) \['gama'\].*'gamma'"),
     ],
 )
 def test_bad_configs_fail_fast_naming_the_key(overrides, message, tmp_path):
@@ -188,3 +194,87 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
     assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12.mp4"
+
+
+def test_resume_keeps_the_saved_iterations_and_refuses_a_run_in_use(tmp_path):
+    train("+task=valve", "profile=tiny", f"runs_root={tmp_path}")
+    run_dir = only_run(tmp_path, "valve")
+    checkpoint = find_checkpoint(run_dir)
+    size = sum(path.stat().st_size for path in checkpoint.rglob("*") if path.is_file())
+    assert size < 5_000_000, f"a tiny run's checkpoint takes {size} bytes"
+
+    with open(run_dir / ".lock", "a") as lock:  # another process training this run
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        busy = train("+task=valve", f"runs_root={tmp_path}", "resume=true", check=False)
+    assert busy.returncode != 0 and "is in use by another process" in busy.stderr
+
+    # Without the tiny profile (30 iterations) and without iterations=: the run's own 2.
+    train("+task=valve", f"runs_root={tmp_path}", "resume=true", timeout=120)
+    assert [int(row["iteration"]) for row in read_metrics(run_dir)] == [1, 2]
+    state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=True)
+    assert state["iteration"] == 2
+
+
+FULL_DISK_AT_THIRD_CHECKPOINT = """
+import errno, runpy, sys
+from pddm_torchrl import checkpoint
+write = checkpoint._write
+def full_disk(path, data):  # the seed data and iteration 1 fit, iteration 2 does not
+    if (path.parent.parent / "checkpoint.prev").exists():
+        raise OSError(errno.ENOSPC, "No space left on device")
+    write(path, data)
+checkpoint._write = full_disk
+sys.argv = ["recipes/train.py", *sys.argv[1:]]
+runpy.run_path("recipes/train.py", run_name="__main__")
+"""
+
+
+def test_a_full_disk_stops_the_run_with_metrics_no_ahead_of_the_checkpoint(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-c", FULL_DISK_AT_THIRD_CHECKPOINT, "+task=valve", "profile=tiny"]
+        + [f"runs_root={tmp_path}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode != 0
+    assert re.search(r"checkpoint\.tmp .*No space left on device.*needs \d+ bytes", result.stderr)
+    run_dir = only_run(tmp_path, "valve")
+    assert not (run_dir / "checkpoint.tmp").exists()
+    state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=True)
+    assert state["iteration"] == 1
+    assert [int(row["iteration"]) for row in read_metrics(run_dir)] == [1]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ([], "Run directory .*typo does not exist"),
+        (["episodes=0"], "episodes must be a positive integer, got 0"),
+        (["episode_length=0"], "episode_length must be a positive integer, got 0"),
+    ],
+)
+def test_evaluate_reports_bad_arguments_and_creates_nothing(tmp_path, overrides, message):
+    result = subprocess.run(
+        [sys.executable, "recipes/evaluate.py", f"run_dir={tmp_path / 'typo'}", *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode != 0 and re.search(message, result.stderr)
+    assert not list(tmp_path.iterdir()), "evaluate.py created files for a missing run"
+
+
+def test_evaluate_the_simulator_without_a_run(tmp_path):
+    run_dir = tmp_path / "simulator"
+    subprocess.run(
+        [sys.executable, "recipes/evaluate.py", "model=simulator", "+task=valve", "episodes=1"]
+        + ["episode_length=3", "video=false", f"run_dir={run_dir}", "+planner.num_samples=8"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    assert list((run_dir / "evaluation").glob("valve_*T3.json"))
