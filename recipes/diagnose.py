@@ -39,7 +39,7 @@ import matplotlib
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from pddm_torchrl.checkpoint import find_checkpoint
+from pddm_torchrl.checkpoint import find_checkpoint, load_weights
 from pddm_torchrl.diagnostics import (
     block_errors,
     effective_sample_size,
@@ -96,7 +96,7 @@ def main(cfg: DictConfig) -> None:
     reward, model, planner = make_agent(run, task, options)
     if not isinstance(model, EnsembleDynamics):
         raise ValueError(f"{run_dir} plans with the simulator: there is no learned model.")
-    model.load_state_dict(torch.load(checkpoint / "model.pt", weights_only=True))
+    model.load_state_dict(load_weights(checkpoint / "model.pt"))
     simulator = SimulatorDynamics(task, options, nthread=0)
     truth = functools.partial(simulator_step, simulator)
     layout = reward.layout

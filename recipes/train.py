@@ -180,9 +180,11 @@ def main(cfg: DictConfig) -> None:
         fitted = time.perf_counter()
         # lines 4-9: R rollouts of T steps, planning with MPC on the model at every step;
         # line 10: append them to D.
+        planner.failed_steps.zero_()  # env steps whose candidates all failed (this process)
         policy.start(total=R * T)
         batch = next(batches)
         planner_ms = policy.close()
+        failed_steps = int(planner.failed_steps)
         dataset.extend(batch.reshape(-1))
         collected = time.perf_counter()
         # The original code's addition: K more random rollouts every iteration.
@@ -213,7 +215,10 @@ def main(cfg: DictConfig) -> None:
         if learned:
             metrics["train_loss"] = float(losses["train_loss"][-1].mean())
             metrics["validation_loss"] = float(losses["validation_loss"][-1].mean())
+            metrics["fit_dropped_rows"] = losses["dropped_rows"]  # non-finite transitions
         metrics["planner_ms_per_step"] = planner_ms
+        if cfg.collector.name == "single":  # worker processes count in their own copies
+            metrics["planner_failed_steps"] = failed_steps
         metrics["fit_seconds"] = fitted - start
         metrics["collect_seconds"] = collected - fitted
         state["wall_clock"] += time.perf_counter() - start
