@@ -25,6 +25,10 @@ PANELS = {
     "episode_length": "episode length (steps)",
     "drop_rate": "drop rate",
     "validation_loss": "model validation loss",
+    "rotation": "ball-pair rotation (deg)",
+    "turn90": "turn90 success (share of episodes)",
+    "turn180": "turn180 success (share of episodes)",
+    "original_score": "original code's score",
 }
 #: The panels drawn unless others are asked for.
 DEFAULT_PANELS = ("episode_reward", "success_rate")
