@@ -644,12 +644,14 @@ def test_planner_reads_ensemble_weights_changed_between_calls(compile, two_threa
     from pddm_torchrl.models import EnsembleDynamics
 
     def make(model, compile=False):
-        return RandomShootingPlanner(
+        # MPPI's weighted mean moves with the predictions (an argmax may pick the same sample)
+        return FilteredMPPIPlanner(
             model,
             make_reward(),
             Bounded(-1.0, 1.0, shape=(DIM,)),
             horizon=3,
             num_samples=128,  # 3 members on 2 threads, 128 rows: the row-split layout
+            gamma=1.0,
             compile=compile,
             generator=torch.Generator(),
         )
