@@ -25,7 +25,7 @@ Design:
   and observed by the task's own :meth:`~pddm_torchrl.tasks.base.PDDMTask.flat_observation`
   at the next step count (so baoding's targets and the handwriting stroke advance). A goal
   drawn once per episode (the valve's angle, the cube's orientation) is not physics: it is
-  copied from the current observation (:data:`EPISODE_GOAL_FIELDS`).
+  copied from the current observation (the task's ``episode_goal_fields``).
 - **Warm start.** ``mujoco.rollout`` does not return the constraint solver's warm start, so
   a predicted state keeps the one it started from. A step from an env's state is thus the
   env's step (the tests: next observations equal to ``1e-6``); the later steps of a plan
@@ -58,14 +58,6 @@ _PHYSICS_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 #: The components ``mujoco.rollout`` takes as controls (held over the substeps).
 _CONTROL_SPEC = mujoco.mjtState.mjSTATE_USER.value
 _WARMSTART_SPEC = mujoco.mjtState.mjSTATE_WARMSTART.value
-#: Observation fields of each task that hold a goal drawn once per episode, which the physics
-#: does not carry: the model copies them from the current observation.
-EPISODE_GOAL_FIELDS: dict[str, tuple[str, ...]] = {
-    "valve": ("goal_angle",),
-    "cube": ("goal_rpy",),
-    "baoding": (),
-    "handwriting": (),
-}
 #: The default private key of the physics state.
 PHYSICS_STATE_KEY = "_physics_state"
 
@@ -245,7 +237,7 @@ class SimulatorDynamics(TensorDictModuleBase):
         self._n_sub_steps = self._environment._n_sub_steps
         layout = scratch.layout
         self._goal_columns = np.concatenate(
-            [np.arange(layout.dim)[layout.slice(name)] for name in EPISODE_GOAL_FIELDS[task]]
+            [np.arange(layout.dim)[layout.slice(name)] for name in scratch.episode_goal_fields]
             + [np.zeros(0, dtype=int)]
         )
         self._moving_goal = type(scratch).update_goal is not PDDMTask.update_goal

@@ -138,6 +138,9 @@ class PDDMTask(base.Task):
     #: The fraction of the way from the zero action's target to each end of ``ctrlrange``
     #: that an action of ``-1`` or ``+1`` reaches.
     action_reach: float = 1.0
+    #: Observation fields holding a goal drawn once per episode (not carried by the physics):
+    #: a model of the physics copies them from the current observation.
+    episode_goal_fields: tuple[str, ...] = ()
 
     def __init__(self, reward: TaskReward, random=None, *, max_joint_speed: float | None = None):
         super().__init__(random=random)

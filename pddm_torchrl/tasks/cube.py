@@ -198,6 +198,7 @@ class CubeReorientation(PDDMTask):
     """
 
     zero_action_pose = ZERO_ACTION_POSE
+    episode_goal_fields = ("goal_rpy",)
 
     def __init__(self, num_goals: int = 2, random=None, *, max_joint_speed: float | None = None):
         self.goal_options = goal_names(num_goals)

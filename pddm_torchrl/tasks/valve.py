@@ -75,6 +75,8 @@ class ValveTurning(PDDMTask):
         True
     """
 
+    episode_goal_fields = ("goal_angle",)
+
     def __init__(self, random=None, *, max_joint_speed: float | None = None):
         super().__init__(ValveReward(), random=random, max_joint_speed=max_joint_speed)
         self.goal_angle = 0.0
