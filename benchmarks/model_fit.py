@@ -6,10 +6,11 @@ At the baoding sizes (observation 40, action 24, hidden 2 x 500) it measures, in
   members with :func:`pddm_torchrl.models.train_epoch`, as a ratio to E = 1 and to a plain
   PyTorch loop over per-member ``nn.Sequential`` models (the same minibatches and optimizer),
   and under bfloat16 autocast (``fit(compute_dtype=torch.bfloat16)``);
-- the forward throughput of :meth:`EnsembleDynamics.predict` at the planner's shape (each
-  member rolls 700 candidates from its own state through 7 chained steps, as one planner call
-  does), as a share of the fp32 GEMM peak (a 2048^3 matmul) timed in the same rounds, against
-  the plain loop, and under bfloat16 autocast against the bf16 GEMM peak.
+- the forward throughput of the planner's ``EnsembleDynamics.frozen().predict`` at its shape
+  (each member rolls 700 candidates from its own state through 7 chained steps, as one planner
+  call does, the snapshot built once a rollout), as a share of the fp32 GEMM peak (a 2048^3
+  matmul) timed in the same rounds, against the plain loop, and under bfloat16 autocast
+  against the bf16 GEMM peak.
 
 Training FLOPs are counted as 3x the forward FLOPs (forward, input and weight gradients).
 
@@ -28,7 +29,7 @@ from allocator import add_system_malloc_flag, apply_allocator
 from timing import gemm, interleaved_best
 from torch import nn
 
-from pddm_torchrl.models import EnsembleDynamics, frozen_weights, make_optimizer, train_epoch
+from pddm_torchrl.models import EnsembleDynamics, make_optimizer, train_epoch
 
 OBSERVATION_DIM, ACTION_DIM, HIDDEN = 40, 24, (500, 500)
 HORIZON = 7  # chained model steps a forward timing covers (the planner's H, Table 1)
@@ -99,8 +100,9 @@ def looped_epoch(model: EnsembleDynamics, rows: list[torch.Tensor], batch_size: 
 
 def forward_variants(model: EnsembleDynamics, candidates: int) -> dict[str, Callable]:
     """The planner's rollout (each member advances ``candidates`` from its own state for
-    ``HORIZON`` chained steps, inside :func:`frozen_weights` as the planners call it),
-    vectorized, looped over plain members, and vectorized under bf16 autocast."""
+    ``HORIZON`` chained steps) as the planners run it: the ensemble's ``frozen()`` snapshot
+    built once a rollout in fp32, the model itself under bf16 autocast; and looped over plain
+    members."""
     members = plain_members(model.ensemble_size)
     observation = torch.randn(model.ensemble_size, candidates, OBSERVATION_DIM)
     actions = torch.rand(HORIZON, candidates, ACTION_DIM) * 2 - 1
@@ -113,10 +115,10 @@ def forward_variants(model: EnsembleDynamics, candidates: int) -> dict[str, Call
             ]
         )
 
-    def rollout(step, dtype=None):
+    def rollout(make_step, dtype=None):
         def run():
-            state = observation
-            with frozen_weights(), torch.autocast("cpu", dtype, enabled=dtype is not None):
+            state, step = observation, make_step()
+            with torch.autocast("cpu", dtype, enabled=dtype is not None):
                 for action in actions:
                     state = step(state, action)
             return state
@@ -124,9 +126,9 @@ def forward_variants(model: EnsembleDynamics, candidates: int) -> dict[str, Call
         return run
 
     return {
-        "ensemble": rollout(model.predict),
-        "loop": rollout(looped_step),
-        "bf16": rollout(model.predict, torch.bfloat16),
+        "ensemble": rollout(lambda: model.frozen().predict),
+        "loop": rollout(lambda: looped_step),
+        "bf16": rollout(lambda: model.predict, torch.bfloat16),
     }
 
 

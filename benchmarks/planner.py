@@ -7,7 +7,8 @@ and compiled. Every time is reported as a ratio to baselines measured in the sam
 
 - ``x peak``: the time the same model FLOPs take at this machine's GEMM peak (a 2048^3 matmul
   in the same dtype, measured in this run);
-- ``x loop``: a bare tensor loop over the horizon calling ``EnsembleDynamics.predict`` and the
+- ``x loop``: a bare tensor loop over the horizon calling the model as the planner does (its
+  ``frozen()`` snapshot, built once a call, in fp32; the model under autocast in bf16) and the
   reward on the same number of candidates (what the planner adds on top of the model);
 - ``x torchrl``: torchrl's ``CEMPlanner`` over a ``ModelBasedEnvBase`` wrapping the same
   ensemble, with the same number of model evaluations (same N, H, iterations), float32 eager.
@@ -83,7 +84,7 @@ def make_planner(name, task, model, model_dtype, compiled: bool):
 
 
 def bare_loop(model: EnsembleDynamics, task: dict, batch: int, iterations: int, model_dtype):
-    """A tensor-only horizon loop over ``model.predict`` and the reward, nothing else."""
+    """A tensor-only horizon loop over the model's ``predict`` and the reward, nothing else."""
     shape = (batch, task["num_samples"])
     observation = torch.randn(*shape, task["observation_dim"])
     actions = torch.rand(*shape, HORIZON, task["action_dim"]) * 2 - 1
@@ -91,10 +92,11 @@ def bare_loop(model: EnsembleDynamics, task: dict, batch: int, iterations: int, 
     @torch.no_grad()
     def run():
         for _ in range(iterations):
+            predict = model.predict if model_dtype is not None else model.frozen().predict
             state, total = observation, 0.0
             for t in range(HORIZON):
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=model_dtype is not None):
-                    state = model.predict(state, actions[..., t, :]).float()
+                    state = predict(state, actions[..., t, :]).float()
                 total = total + quadratic_reward(state)
             total.mean(0)
 
@@ -102,7 +104,8 @@ def bare_loop(model: EnsembleDynamics, task: dict, batch: int, iterations: int, 
 
 
 class EnsembleWorld(TensorDictModuleBase):
-    """torchrl-side world model: member states ``[*B, E, D]`` advanced by the ensemble."""
+    """torchrl-side world model: member states ``[*B, E, D]`` advanced by the ensemble's
+    ``frozen()`` snapshot, built at every model call (an env step knows no control step)."""
 
     def __init__(self, model: EnsembleDynamics):
         super().__init__()
@@ -112,7 +115,7 @@ class EnsembleWorld(TensorDictModuleBase):
 
     def forward(self, tensordict):
         members = tensordict["observation"].movedim(-2, 0)
-        next_members = self.model.predict(members, tensordict["action"])
+        next_members = self.model.frozen().predict(members, tensordict["action"])
         reward = quadratic_reward(next_members).mean(0)
         tensordict.set("observation", next_members.movedim(0, -2))
         tensordict.set("reward", reward)

@@ -6,10 +6,12 @@ import importlib
 import inspect
 from types import ModuleType
 
+from dm_control.rl import control
 from torchrl.envs import (
     CatTensors,
     Compose,
     DoubleToFloat,
+    EnvBase,
     InitTracker,
     RewardSum,
     StepCounter,
@@ -117,3 +119,32 @@ def make_env(
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def dm_control_env(env: EnvBase) -> control.Environment:
+    """The dm_control environment under an env of :func:`make_env` (its ``task``, ``physics``
+    and ``control_timestep()``), through any transforms appended to it.
+
+    Examples:
+        >>> env = make_env("valve", seed=0)
+        >>> type(dm_control_env(env).task).__name__
+        'ValveTurning'
+    """
+    base = env.base_env
+    if not isinstance(base, DMControlWrapper):
+        raise TypeError(
+            f"Expected an env of make_env (over a DMControlWrapper), got one over "
+            f"{type(base).__name__}."
+        )
+    return base._env
+
+
+def control_timestep(env: EnvBase) -> float:
+    """Seconds per control step of an env of :func:`make_env`: ``1 / control_timestep(env)``
+    frames per second play its rollouts in real time.
+
+    Examples:
+        >>> control_timestep(make_env("valve"))
+        0.15
+    """
+    return dm_control_env(env).control_timestep()

@@ -15,7 +15,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from pddm_torchrl.planners.base import check_in_interval, check_positive_int
+from pddm_torchrl.validation import check_in_interval, check_positive_int
 
 
 class RandomWalkPolicy(TensorDictModuleBase):

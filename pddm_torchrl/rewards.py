@@ -10,16 +10,15 @@ very same method after every physics step, so the env reward *is* this module's 
 
 from __future__ import annotations
 
+import math
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from pddm_torchrl.observation import ObservationLayout
-
-
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", *((key,) if isinstance(key, str) else tuple(key)))
+from pddm_torchrl.validation import check_in_interval
 
 
 class TaskReward(TensorDictModuleBase):
@@ -52,8 +51,8 @@ class TaskReward(TensorDictModuleBase):
         terminated_key: NestedKey = "terminated",
     ):
         super().__init__()
-        self.in_keys = [action_key, _next(observation_key)]
-        self.out_keys = [_next(reward_key), _next(terminated_key)]
+        self.in_keys = [action_key, unravel_key(("next", observation_key))]
+        self.out_keys = [unravel_key(("next", key)) for key in (reward_key, terminated_key)]
 
     def compute(
         self, next_observation: torch.Tensor, action: torch.Tensor
@@ -587,12 +586,15 @@ class CubeReward(TaskReward):
     drop_height = 0.14
 
     def __init__(self, *, success_threshold: float = 0.25, **keys):
-        if not success_threshold > 0.0:
-            raise ValueError(
-                f"success_threshold must be a positive angle (rad), got {success_threshold!r}."
-            )
         super().__init__(**keys)
-        self.success_threshold = float(success_threshold)
+        self.success_threshold = check_in_interval(
+            "success_threshold",
+            success_threshold,
+            0.0,
+            math.inf,
+            open_low=True,
+            expected="a positive angle (rad)",
+        )
 
     def orientation_error(self, next_observation: torch.Tensor) -> torch.Tensor:
         """``||e||``, the wrapped roll-pitch-yaw error to the goal (rad), shape ``[*B]``."""
@@ -677,12 +679,13 @@ class HandwritingReward(TaskReward):
     Examples:
         >>> import torch
         >>> reward = HandwritingReward()
-        >>> observation = torch.zeros(3, 48)
-        >>> observation[:, 27:30] = torch.tensor([-0.433, 0.25, 0.866])  # resting lean
-        >>> observation[0, 26] = 0.001  # tip 1 mm above the paper
-        >>> observation[1, 24] = 0.01  # tip 1 cm from the target
-        >>> observation[2, 27:30] = torch.tensor([0.433, -0.25, 0.866])  # tipped forward
-        >>> r, terminated = reward.compute(observation, torch.zeros(3, 24))
+        >>> tip, axis = (reward.layout.slice(name) for name in ("tip_position", "pencil_axis"))
+        >>> observation = torch.zeros(3, reward.layout.dim)
+        >>> observation[:, axis] = torch.tensor([-0.433, 0.25, 0.866])  # the resting lean
+        >>> observation[0, tip] = torch.tensor([0.0, 0.0, 0.001])  # 1 mm above the paper
+        >>> observation[1, tip] = torch.tensor([0.01, 0.0, 0.0])  # 1 cm from the target
+        >>> observation[2, axis] = torch.tensor([0.433, -0.25, 0.866])  # tipped forward
+        >>> r, terminated = reward.compute(observation, torch.zeros(3, reward.action_dim))
         >>> r
         tensor([ -0.0200,  -1.0000, -10.0000])
         >>> terminated

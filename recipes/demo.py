@@ -15,7 +15,7 @@ import math
 
 import torch
 
-from pddm_torchrl.envs import TASKS, make_env
+from pddm_torchrl.envs import TASKS, control_timestep, make_env
 from pddm_torchrl.video import write_mp4
 
 
@@ -50,8 +50,7 @@ def main() -> None:
         rollout = env.rollout(args.steps, replay(actions))
         frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
         total_reward = rollout["next", "reward"].sum().item()
-        control_timestep = env.base_env._env.control_timestep()
-        path = write_mp4(frames, f"{args.out}/{task}.mp4", fps=1 / control_timestep)
+        path = write_mp4(frames, f"{args.out}/{task}.mp4", fps=1 / control_timestep(env))
         print(f"{task}: {len(rollout)} steps, return {total_reward:.1f}, video {path}")
 
 

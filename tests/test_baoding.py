@@ -7,7 +7,7 @@ import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
-from pddm_torchrl.envs import make_env
+from pddm_torchrl.envs import dm_control_env, make_env
 from pddm_torchrl.rewards import BAODING_LAYOUT, BaodingReward
 from pddm_torchrl.tasks import baoding
 from pddm_torchrl.tasks.adroit import HAND_JOINTS, hand_scene_spec
@@ -87,7 +87,7 @@ def test_each_slice_reads_the_physical_state(env):
 def test_torchrl_observation_is_the_layout_order():
     env = make_env("baoding", seed=0)
     observation = env.reset()["observation"]
-    task, physics = env.base_env._env.task, env.base_env._env.physics
+    task, physics = dm_control_env(env).task, dm_control_env(env).physics
     expected = torch.as_tensor(task.flat_observation(physics), dtype=torch.float32)
     torch.testing.assert_close(observation, expected, rtol=0, atol=0)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from pddm_torchrl.envs import make_env
+from pddm_torchrl.envs import dm_control_env, make_env
 from pddm_torchrl.rewards import CUBE_LAYOUT, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks import cube
 from pddm_torchrl.tasks.adroit import HAND_JOINTS
@@ -174,7 +174,7 @@ def test_small_random_actions_do_not_drop_the_cube_at_once(env):
 def test_drop_terminates_the_torchrl_episode():
     torchrl_env = make_env("cube", seed=0)
     tensordict = torchrl_env.reset()
-    physics = torchrl_env.base_env._env.physics
+    physics = dm_control_env(torchrl_env).physics
     physics.named.data.qpos["cube"] = [0.3, 0.0, 0.03, 1.0, 0.0, 0.0, 0.0]  # on the table
     tensordict["action"] = torch.zeros(24)
     tensordict = torchrl_env.step(tensordict)

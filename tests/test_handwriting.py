@@ -8,9 +8,9 @@ import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
-from pddm_torchrl.envs import make_env
+from pddm_torchrl.envs import dm_control_env, make_env
 from pddm_torchrl.rewards import HANDWRITING_LAYOUT, HandwritingReward
-from pddm_torchrl.tasks import handwriting
+from pddm_torchrl.tasks import handwriting, handwriting_scene
 from pddm_torchrl.tasks.adroit import HAND_JOINTS
 
 LAYOUT = HANDWRITING_LAYOUT
@@ -60,17 +60,17 @@ def test_dimensions_and_camera(fixed_env):
     physics = fixed_env.physics
     assert LAYOUT.dim == 48 and physics.model.nu == 24
     assert fixed_env.control_timestep() == pytest.approx(0.1)
-    assert physics.model.id2name(0, "camera") == handwriting.CAMERA
+    assert physics.model.id2name(0, "camera") == handwriting_scene.CAMERA
     assert physics.model.ptr.body("forearm").dofnum == 0  # the hand's base is fixed
 
 
 def test_zero_action_holds_the_grasp_targets(fixed_env):
     fixed_env.reset()
     fixed_env.step(np.zeros(24))
-    targets = [handwriting.GRASP_TARGETS[joint] for joint in HAND_JOINTS]
+    targets = [handwriting_scene.GRASP_TARGETS[joint] for joint in HAND_JOINTS]
     np.testing.assert_allclose(fixed_env.physics.data.ctrl, targets, atol=1e-12)
     low, high = fixed_env.physics.model.actuator_ctrlrange.T
-    np.testing.assert_allclose(high - low, 2 * handwriting.CONTROL_HALF_RANGE)
+    np.testing.assert_allclose(high - low, 2 * handwriting_scene.CONTROL_HALF_RANGE)
 
 
 def test_rest_state_is_a_grasp_with_the_tip_on_the_paper(fixed_env):
@@ -127,8 +127,10 @@ def test_hand_qpos_slice_holds_the_joint_angles(fixed_env):
 def test_tip_and_axis_slices(fixed_env):
     fixed_env.reset()
     physics, task = fixed_env.physics, fixed_env.task
-    paper_x, paper_y = handwriting.PAPER_CENTRE
-    tip_height = handwriting.PAPER_TOP + handwriting.LEAD_RADIUS + 0.02  # 2 cm above the paper
+    paper_x, paper_y = handwriting_scene.PAPER_CENTRE
+    tip_height = (
+        handwriting_scene.PAPER_TOP + handwriting_scene.LEAD_RADIUS + 0.02
+    )  # 2 cm above the paper
     pencil_pose(physics, [paper_x + 0.03, paper_y - 0.01, tip_height], math.radians(40.0))
     observation = observation_at(physics, task)
     np.testing.assert_allclose(
@@ -170,7 +172,7 @@ def test_marker_shows_the_target(fixed_env):
     fixed_env.reset()
     observation = fixed_env.step(np.zeros(24)).observation
     marker = fixed_env.physics.named.data.mocap_pos["target"]
-    np.testing.assert_allclose(marker[:2] - handwriting.PAPER_CENTRE, observation["target"])
+    np.testing.assert_allclose(marker[:2] - handwriting_scene.PAPER_CENTRE, observation["target"])
 
 
 # ---- strokes and variants ----
@@ -300,9 +302,9 @@ def test_episode_success_needs_tracking_contact_and_no_drop():
 def test_drop_terminates_the_torchrl_episode():
     env = make_env("handwriting", seed=0)
     td = env.reset()
-    physics = env.base_env._env.physics
-    paper_x, paper_y = handwriting.PAPER_CENTRE
-    lying = handwriting.PAPER_TOP + handwriting.SHAFT_RADIUS + 0.001
+    physics = dm_control_env(env).physics
+    paper_x, paper_y = handwriting_scene.PAPER_CENTRE
+    lying = handwriting_scene.PAPER_TOP + handwriting_scene.SHAFT_RADIUS + 0.001
     pencil_pose(physics, [paper_x + 0.05, paper_y + 0.05, lying], math.pi / 2)
     td["action"] = torch.zeros(24)
     td = env.step(td)
@@ -313,7 +315,7 @@ def test_torchrl_rollout_with_zero_actions_tracks_the_stroke_targets():
     env = make_env("handwriting", seed=0, max_episode_steps=5)
     td = env.reset()
     first_target = td["observation"][LAYOUT.slice("target")]
-    task = env.base_env._env.task
+    task = dm_control_env(env).task
     torch.testing.assert_close(first_target, torch.tensor(task.stroke[0], dtype=torch.float32))
     for step in range(1, 6):
         td["action"] = torch.zeros(24)
@@ -328,6 +330,6 @@ def test_torchrl_rollout_with_zero_actions_tracks_the_stroke_targets():
 def test_rendered_frame_shows_the_scene(fixed_env):
     fixed_env.reset()
     frame = fixed_env.physics.render(60, 80, camera_id=0)
-    top = fixed_env.physics.render(60, 80, camera_id=handwriting.TOP_CAMERA)
+    top = fixed_env.physics.render(60, 80, camera_id=handwriting_scene.TOP_CAMERA)
     assert frame.std() > 5.0 and top.std() > 5.0
     assert mujoco.mjtCamLight(fixed_env.physics.model.cam_mode[0]).name.endswith("TARGETBODY")

@@ -1,6 +1,5 @@
 """Ensemble dynamics model: shapes, vectorization, normalization, fitting, checkpoints."""
 
-import contextlib
 import copy
 import math
 import sys
@@ -21,7 +20,7 @@ from pddm_torchrl.models import (
     SymmetryAugmentation,
     fit,
 )
-from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks, frozen_weights
+from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks
 
 D, A, E = 5, 3, 3
 HIDDEN = (16, 16)
@@ -124,11 +123,6 @@ def test_per_member_shapes(batch):
     model = make_model()
     observation = torch.randn(E, *batch, D)
     assert model.predict(observation, torch.randn(*batch, A)).shape == (E, *batch, D)
-    assert model.predict_per_member(observation, torch.randn(E, *batch, A)).shape == (
-        E,
-        *batch,
-        D,
-    )
 
 
 def test_shared_start_gives_every_member_the_same_state():
@@ -136,9 +130,7 @@ def test_shared_start_gives_every_member_the_same_state():
     observation, action = torch.randn(6, D), torch.randn(6, A)
     shared = model.predict(observation, action)
     per_member = model.predict(observation.expand(E, 6, D), action)
-    both = model.predict_per_member(observation.expand(E, 6, D), action.expand(E, 6, A))
     torch.testing.assert_close(shared, per_member)
-    torch.testing.assert_close(shared, both)
 
 
 def test_batch_shapes_broadcast():
@@ -161,14 +153,6 @@ def test_wrong_shapes_name_expected_and_received(observation_shape, action_shape
     model = make_model()
     with pytest.raises(ValueError, match=match):
         model.predict(torch.randn(observation_shape), torch.randn(action_shape))
-
-
-def test_predict_per_member_rejects_shared_action():
-    model = make_model()
-    with pytest.raises(ValueError, match=r"action \[3, \*B, 3\]"):
-        model.predict_per_member(torch.randn(E, 4, D), torch.randn(4, A))
-    with pytest.raises(ValueError, match="leading member dimension"):
-        model.predict_per_member(torch.randn(E, 4, D), torch.randn(2, 4, A))
 
 
 def test_normalized_delta_rejects_other_member_counts():
@@ -239,8 +223,8 @@ def per_member_mlp(mlp: EnsembleMLP, x: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("shared_input", [False, True])
 def test_row_split_equals_the_per_member_products(shared_input, two_threads):
-    """3 members on 2 threads split the rows in 2 chunks, in inference (folded biases) and in
-    training; outputs and gradients are those of the members computed one by one."""
+    """3 members on 2 threads split the rows in 2 chunks, with and without autograd; outputs
+    and gradients are those of the members computed one by one."""
     mlp = EnsembleMLP(3, D + A, (16, 16), D)
     x = torch.randn(1 if shared_input else 3, 2 * MIN_CHUNK_ROWS, D + A)
     expected = per_member_mlp(mlp, x)
@@ -258,84 +242,54 @@ def test_row_split_equals_the_per_member_products(shared_input, two_threads):
         torch.testing.assert_close(parameter.grad, grad, atol=1e-4, rtol=1e-4)
 
 
-def test_frozen_weights_builds_the_row_split_layout_once_a_block(two_threads):
-    mlp = EnsembleMLP(3, D, (7,), 4)
-    x = torch.randn(3, 2 * MIN_CHUNK_ROWS, D)
-    with torch.no_grad():
-        with frozen_weights():
-            first = mlp(x)
-            mlp[0].weight.add_(1.0)  # breaks the block's promise: the cached layout is used
-            inside = mlp(x)
-        after = mlp(x)
-        with frozen_weights():
-            next_block = mlp(x)
-    expected = per_member_mlp(mlp, x).detach()
-    torch.testing.assert_close(inside, first)
-    torch.testing.assert_close(after, expected, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(next_block, expected, atol=1e-5, rtol=1e-5)
-
-
 @pytest.mark.parametrize("ensemble_size", [1, 2, 3])
-@pytest.mark.parametrize("shared_input", [False, True])
-def test_inference_with_folded_biases_equals_the_plain_forward(
-    ensemble_size, shared_input, two_threads
-):
-    """Without autograd a ReLU MLP folds its biases forward (3 members on 2 threads also split
-    the rows); the output is the plain forward's, in and out of a frozen_weights block, and a
-    bias changed between blocks is seen by the next one."""
-    mlp = EnsembleMLP(ensemble_size, D + A, (32, 32), D)
-    x = torch.randn(1 if shared_input else ensemble_size, 2 * MIN_CHUNK_ROWS, D + A)
-    with torch.no_grad():
-        folded = mlp(x)
-        with frozen_weights():
-            mlp(x)
-            in_block = mlp(x)
-        mlp[2].bias.add_(0.5)
-        with frozen_weights():
-            changed = mlp(x)
-    changed_plain = mlp(x)  # autograd on: the plain forward
-    with torch.no_grad():
-        mlp[2].bias.sub_(0.5)
-    plain = mlp(x)
-    for output, expected in ((folded, plain), (in_block, plain), (changed, changed_plain)):
-        assert output.shape == (ensemble_size, 2 * MIN_CHUNK_ROWS, D)
-        torch.testing.assert_close(output, expected.detach(), atol=1e-5, rtol=1e-5)
-    assert not torch.allclose(changed, folded)
-
-
 @pytest.mark.parametrize("learn_variance", [False, True])
 @pytest.mark.parametrize(
     "observation_shape, action_shape",
     [
         ((2 * MIN_CHUNK_ROWS, D), (2 * MIN_CHUNK_ROWS, A)),  # shared start, row split
-        ((E, 2 * MIN_CHUNK_ROWS, D), (2 * MIN_CHUNK_ROWS, A)),  # per member, row split
-        ((1, 9, D), (4, 9, A)),  # the observation broadcast over the action batch
-        ((E, 0, D), (0, A)),  # no rows
+        (("E", 2 * MIN_CHUNK_ROWS, D), (2 * MIN_CHUNK_ROWS, A)),  # per member, row split
+        ((1, 9, D), (4, 9, A)),  # the observation broadcast over the action batch, no split
+        (("E", 0, D), (0, A)),  # no rows
     ],
 )
-def test_inference_folds_the_normalizations_into_the_network(
-    learn_variance, observation_shape, action_shape, two_threads
+def test_frozen_snapshot_equals_the_training_forward(
+    ensemble_size, learn_variance, observation_shape, action_shape, two_threads
 ):
-    """Without autograd predict folds the normalizers into the first and last layers and
-    accumulates the last product into ``s + c_L``; the prediction is the plain path's, member
-    by member, and normalizer statistics changed between frozen_weights blocks are seen."""
-    model = with_random_statistics(make_model(learn_variance=learn_variance))
+    """The snapshot folds the normalizers and biases into the weights (and, 3 members on 2
+    threads, keeps the row split's layout); its prediction is the training forward's, member
+    by member, and a snapshot built after the weights or statistics change sees them."""
+    model = with_random_statistics(
+        make_model(ensemble_size=ensemble_size, learn_variance=learn_variance)
+    )
+    observation_shape = [ensemble_size if size == "E" else size for size in observation_shape]
     observation, action = torch.randn(observation_shape), torch.randn(action_shape)
-    plain = model.predict(observation, action).detach()  # autograd on: the plain path
+    expected = model.predict(observation, action).detach()
     if not learn_variance and observation.ndim == action.ndim + 1 and observation.shape[1]:
-        looped = [looped_prediction(model, observation[e], action, e) for e in range(E)]
-        torch.testing.assert_close(plain, torch.stack(looped).detach(), atol=1e-5, rtol=1e-5)
+        looped = [looped_prediction(model, observation[e], action, e) for e in range(ensemble_size)]
+        torch.testing.assert_close(expected, torch.stack(looped).detach(), atol=1e-5, rtol=1e-5)
+    frozen = model.frozen()
+    assert frozen.chunks == (2 if ensemble_size == 3 else 1)
+    prediction = frozen.predict(observation, action)
+    assert not prediction.requires_grad
+    torch.testing.assert_close(prediction, expected, atol=1e-5, rtol=1e-5)
     with torch.no_grad():
-        folded = model.predict(observation, action)
-        with frozen_weights():
-            model.predict(observation, action)
-            in_block = model.predict(observation, action)
         model.delta_normalizer.loc.add_(1.0)
-        with frozen_weights():
-            shifted = model.predict(observation, action)
-    for output, expected in ((folded, plain), (in_block, plain), (shifted, plain + 1.0)):
-        assert output.shape == plain.shape
-        torch.testing.assert_close(output, expected, atol=1e-5, rtol=1e-5)
+        model.network[2].bias.add_(0.5)
+    changed = model.predict(observation, action).detach()
+    torch.testing.assert_close(model.frozen().predict(observation, action), changed)
+    if observation.shape[-2]:
+        assert not torch.allclose(changed, expected)
+
+
+def test_frozen_snapshot_keeps_the_keys_and_the_rank_rule():
+    model = make_model(observation_key="state", next_observation_key="predicted")
+    frozen = model.frozen()
+    assert frozen.in_keys == model.in_keys and frozen.out_keys == model.out_keys
+    td = TensorDict({"state": torch.randn(6, D), "action": torch.randn(6, A)}, [6])
+    torch.testing.assert_close(frozen(td.clone())["predicted"], model(td.clone())["predicted"])
+    with pytest.raises(ValueError, match="leading member dimension of size 3"):
+        frozen.predict(torch.randn(E + 1, 4, D), torch.randn(4, A))
 
 
 def test_members_get_independent_gradients():
@@ -362,11 +316,10 @@ def test_compiles_without_graph_breaks(grad):
         )
 
 
-def test_frozen_weights_block_traced_with_a_compiled_rollout_builds_the_layout_once(
-    two_threads,
-):
-    """A frozen_weights block inside a compiled function is traced with it: the row split's
-    repeated weights enter the graph once, not once per model call."""
+def test_compiled_rollout_reads_a_new_snapshot_without_recompiling(two_threads):
+    """A snapshot passed to a compiled rollout is one of its inputs: its layout (the row
+    split's repeated weights) is built outside the graph, and a new snapshot of changed weights
+    runs the same graph."""
     model = make_model()
     graphs = []
 
@@ -374,23 +327,22 @@ def test_frozen_weights_block_traced_with_a_compiled_rollout_builds_the_layout_o
         graphs.append(graph_module)
         return graph_module.forward
 
-    def rollout(observation, actions, frozen):
-        with frozen_weights() if frozen else contextlib.nullcontext():
-            for action in actions:
-                observation = model.predict(observation, action)
+    def rollout(frozen, observation, actions):
+        for action in actions:
+            observation = frozen.predict(observation, action)
         return observation
 
     observation, actions = torch.randn(2 * MIN_CHUNK_ROWS, D), torch.randn(4, 2 * MIN_CHUNK_ROWS, A)
-    with torch.no_grad():
-        expected = rollout(observation, actions, frozen=False)
-        for frozen in (True, False):
-            compiled = torch.compile(rollout, backend=record, fullgraph=True, dynamic=False)
-            torch.testing.assert_close(compiled(observation, actions, frozen), expected)
-    layers = len(HIDDEN) + 1
-    repeats = [
-        sum(node.target == "flatten" for node in graph.graph.nodes) for graph in graphs
-    ]  # one flatten per repeated weight or floor (``_repeat``)
-    assert repeats == [layers + len(HIDDEN), len(actions) * (layers + len(HIDDEN))]
+    compiled = torch.compile(rollout, backend=record, fullgraph=True, dynamic=False)
+    for _ in range(2):
+        frozen = model.frozen()
+        torch.testing.assert_close(
+            compiled(frozen, observation, actions), rollout(frozen, observation, actions)
+        )
+        with torch.no_grad():
+            model.network[0].weight.add_(0.1)
+    assert len(graphs) == 1
+    assert not any(node.target == "flatten" for node in graphs[0].graph.nodes)
 
 
 def test_bfloat16_autocast_returns_float32_close_to_float32():
@@ -696,11 +648,13 @@ def test_state_dict_round_trip():
 @pytest.mark.parametrize("observation_dim, action_dim", [(D + 1, A), (D, A + 2)])
 def test_loading_other_sizes_names_both_shapes(observation_dim, action_dim):
     other = EnsembleDynamics(observation_dim, action_dim, ensemble_size=E, hidden_sizes=HIDDEN)
-    with pytest.raises(ValueError) as error:
+    with pytest.raises(RuntimeError, match="size mismatch") as error:
         make_model().load_state_dict(other.state_dict())
     message = str(error.value)
-    assert f"observation_dim={observation_dim}, action_dim={action_dim}" in message
-    assert f"observation_dim={D}, action_dim={A}" in message
+    assert (
+        f"torch.Size([{E}, {observation_dim + action_dim}, {HIDDEN[0]}]) from checkpoint" in message
+    )
+    assert f"the shape in current model is torch.Size([{E}, {D + A}, {HIDDEN[0]}])" in message
 
 
 def test_fit_from_replay_buffer_of_env_rollout():

@@ -639,8 +639,8 @@ def test_multisync_collector_workers_plan_with_updated_weights():
 )
 def test_planner_reads_ensemble_weights_changed_between_calls(compile, two_threads):
     """Weights written behind autograd's back between calls (as a collector's shared-memory
-    sync does) are read by the next call: nothing of the model is kept from call to call.
-    Compiled, the step's frozen_weights block is traced with it in one graph."""
+    sync does) are read by the next call: each call plans with a new frozen() snapshot of the
+    ensemble, compiled as an input of the step."""
     from pddm_torchrl.models import EnsembleDynamics
 
     def make(model, compile=False):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from pddm_torchrl.envs import make_env
+from pddm_torchrl.envs import dm_control_env, make_env
 from pddm_torchrl.rewards import VALVE_LAYOUT, ValveReward, wrapped_angle_difference
 from pddm_torchrl.tasks import dclaw
 from pddm_torchrl.tasks.valve import (
@@ -124,7 +124,7 @@ def test_valve_angle_is_not_wrapped(env):
 
 def test_first_observation_carries_the_new_goal():
     torch_env = make_env("valve", seed=5, max_episode_steps=3)
-    task = torch_env.base_env._env.task
+    task = dm_control_env(torch_env).task
     goals = []
     for _ in range(3):
         td = torch_env.reset()

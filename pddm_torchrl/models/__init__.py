@@ -5,7 +5,7 @@ from pddm_torchrl.models.ensemble import (
     EnsembleDynamics,
     EnsembleLinear,
     EnsembleMLP,
-    frozen_weights,
+    FrozenEnsembleDynamics,
 )
 from pddm_torchrl.models.fit import (
     SymmetryAugmentation,
@@ -26,13 +26,13 @@ __all__ = [
     "EnsembleDynamics",
     "EnsembleLinear",
     "EnsembleMLP",
+    "FrozenEnsembleDynamics",
     "Normalizer",
     "PhysicsState",
     "SimulatorDynamics",
     "SymmetryAugmentation",
     "evaluate",
     "fit",
-    "frozen_weights",
     "make_optimizer",
     "physics_state",
     "train_epoch",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from pddm_torchrl.validation import check_positive_int
+
 
 class Normalizer(nn.Module):
     """Affine per-column standardization ``x_n = (x - loc) / scale``.
@@ -39,8 +41,7 @@ class Normalizer(nn.Module):
 
     def __init__(self, dim: int, min_scale: float = 1e-6):
         super().__init__()
-        if dim <= 0:
-            raise ValueError(f"Normalizer dim must be a positive integer, got {dim}.")
+        check_positive_int("Normalizer dim", dim)
         self.min_scale = min_scale
         self.register_buffer("loc", torch.zeros(dim))
         self.register_buffer("scale", torch.ones(dim))

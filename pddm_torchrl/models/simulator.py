@@ -50,6 +50,7 @@ from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from pddm_torchrl.envs import task_module
 from pddm_torchrl.tasks.base import PDDMTask
+from pddm_torchrl.validation import check_positive_int
 
 #: The MuJoCo state components carried by :class:`PhysicsState` (before the step count).
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION.value
@@ -219,9 +220,7 @@ class SimulatorDynamics(TensorDictModuleBase):
                 f"{self.options['trajectory']!r}: its stroke is drawn per episode and the "
                 "observation holds only the next points of it."
             )
-        if isinstance(nthread, bool) or not isinstance(nthread, int) or nthread < 0:
-            raise ValueError(f"nthread must be a non-negative integer, got {nthread!r}.")
-        self.nthread = nthread
+        self.nthread = check_positive_int("nthread", nthread, allow_zero=True)
         self.observation_key = unravel_key(observation_key)
         self.action_key = unravel_key(action_key)
         self.state_key = unravel_key(state_key)

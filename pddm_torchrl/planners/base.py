@@ -11,8 +11,10 @@ every collector backend.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase, unravel_key
@@ -21,45 +23,15 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import Compose, TensorDictPrimer, Transform
 
-from pddm_torchrl.models.ensemble import frozen_weights
+from pddm_torchrl.validation import check_in_interval, check_positive_int
+
+#: The returns ``[*B, N]`` of candidate sequences ``[*B, N, H, A]`` (:meth:`PlannerBase.returns`
+#: with the observation and the world model bound).
+Score = Callable[[torch.Tensor], torch.Tensor]
 
 
 def _next(key: NestedKey) -> NestedKey:
     return unravel_key(("next", key))
-
-
-def check_positive_int(name: str, value) -> int:
-    """Return ``value`` if it is a positive integer, else raise an error naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-    return value
-
-
-def check_in_interval(name: str, value, low: float, high: float, *, open_low: bool = False):
-    """Return ``value`` as a float if it is a finite number in ``[low, high]`` (``(low, high]``
-    if ``open_low``); infinite and NaN values are rejected whatever the bounds.
-
-    Examples:
-        >>> check_in_interval("beta", 1, 0.0, 1.0, open_low=True)
-        1.0
-        >>> check_in_interval("gamma", float("inf"), 0.0, float("inf"), open_low=True)
-        Traceback (most recent call last):
-        ...
-        ValueError: gamma must be a finite number in (0.0, inf), got inf.
-    """
-    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (
-        is_number
-        and math.isfinite(value)
-        and (value > low if open_low else value >= low)
-        and value <= high
-    ):
-        opening = "(" if open_low else "["
-        closing = "]" if math.isfinite(high) else ")"
-        raise ValueError(
-            f"{name} must be a finite number in {opening}{low}, {high}{closing}, got {value!r}."
-        )
-    return float(value)
 
 
 def all_failed(returns: torch.Tensor) -> torch.Tensor:
@@ -105,13 +77,17 @@ class PlannerBase(TensorDictModuleBase):
     ``[*B, H, A]`` (private key ``plan_key``, created by :meth:`make_tensordict_primer`) and
     ``is_init`` ``[*B, 1]``. The previous plan is shifted by one step (its last row repeated)
     and reset to the centre of the action box wherever ``is_init`` is true or the plan holds a
-    NaN or inf; the subclass optimizes it (:meth:`_optimize`, which also gets the previous
-    plan's first row: the action executed at the previous step); the planner writes the plan's
-    first action under ``action_key`` and the plan under ``("next", plan_key)``. Without
-    ``is_init`` no environment is reset (add :class:`~torchrl.envs.InitTracker` to the env);
-    without a previous plan every environment starts from the centre of the box, and the
-    first such call of a planner warns (the env lacks :meth:`make_tensordict_primer`, so the
-    planner never warm-starts).
+    NaN or inf; the subclass optimizes it; the planner writes the plan's first action under
+    ``action_key`` and the plan under ``("next", plan_key)``. Without ``is_init`` no
+    environment is reset (add :class:`~torchrl.envs.InitTracker` to the env); without a
+    previous plan every environment starts from the centre of the box, and the first such call
+    of a planner warns (the env lacks :meth:`make_tensordict_primer`, so the planner never
+    warm-starts).
+
+    A subclass is a pure optimizer: :meth:`_optimize` gets a score function (the candidates'
+    :meth:`returns`, the observation and the world model bound), the warm-started plan, the
+    action executed at the previous step and the call's noise (:meth:`sample_noise`, of the
+    subclass's ``noise_shape``); it never sees the world model.
 
     Sequences are scored by :meth:`returns`: the sum over the horizon of the predicted rewards
     (no discount), averaged over the ensemble members when the world model has a member
@@ -120,10 +96,10 @@ class PlannerBase(TensorDictModuleBase):
     predicted reward, as in the paper's code (a fixed cost of 500 a step). Sequences whose
     return is not finite (the model produced NaN or inf) get the worst score, so the output is
     always finite and inside the action spec. The environment steps in which every candidate
-    failed are counted in ``failed_steps``. The world model's weights are taken as fixed for
-    the duration of a call (:meth:`plan_step` opens a :func:`~pddm_torchrl.models.frozen_weights`
-    block, also when compiled, which lets :class:`~pddm_torchrl.models.EnsembleDynamics` build
-    its inference weight layout once a call).
+    failed are counted in ``failed_steps``. Each call plans with :meth:`inference_model`: a
+    world model that has a ``frozen()`` method (as
+    :class:`~pddm_torchrl.models.EnsembleDynamics` has) is planned with the snapshot it
+    returns, built once a call from the current weights.
 
     Randomness: each call draws its noise from ``generator`` (or the global RNG), outside the
     (possibly compiled) planning step, and every environment of the batch draws its own
@@ -148,13 +124,15 @@ class PlannerBase(TensorDictModuleBase):
             :class:`~torchrl.data.Composite` holding it under ``action_key``.
 
     Keyword Args:
-        horizon (int): the planning horizon ``H``.
-        num_samples (int): the number ``N`` of candidate sequences a call scores.
+        horizon (int): the planning horizon ``H``. Defaults to ``7`` (Table 1).
+        num_samples (int): the number ``N`` of candidate sequences a call scores (an
+            iteration, for CEM). Defaults to ``700`` (Table 1, hand tasks).
         terminal_reward (float): reward of each step from a predicted termination on.
             Defaults to ``-500.0``.
-        model_dtype (torch.dtype, optional): ``torch.bfloat16`` runs the world model under
-            :func:`torch.autocast` (weights kept in float32, states accumulated in the
-            observation's dtype). Defaults to ``None`` (the model's own dtype).
+        model_dtype (torch.dtype, optional): ``torch.bfloat16`` runs the world model itself
+            (not its ``frozen()`` snapshot) under :func:`torch.autocast` (weights kept in
+            float32, states accumulated in the observation's dtype). Defaults to ``None`` (the
+            model's own dtype).
         compile (bool or dict): compile the planning step with :func:`torch.compile` (a dict
             is passed to it as keyword arguments). Defaults to ``False``.
         generator (torch.Generator, optional): the random generator of the noise, on the
@@ -182,7 +160,10 @@ class PlannerBase(TensorDictModuleBase):
             predicted NaN or inf for all of them), accumulated without host synchronization.
             It is not in the ``state_dict``, and each process's copy of the planner counts its
             own calls.
+        uniform_noise (bool): the noise is uniform in ``[0, 1)`` (else standard normal).
     """
+
+    uniform_noise = False
 
     def __init__(
         self,
@@ -190,8 +171,8 @@ class PlannerBase(TensorDictModuleBase):
         reward: TensorDictModuleBase,
         action_spec: TensorSpec,
         *,
-        horizon: int,
-        num_samples: int,
+        horizon: int = 7,
+        num_samples: int = 700,
         terminal_reward: float = -500.0,
         model_dtype: torch.dtype | None = None,
         compile: bool | dict = False,
@@ -207,9 +188,9 @@ class PlannerBase(TensorDictModuleBase):
         super().__init__()
         self.horizon = check_positive_int("horizon", horizon)
         self.num_samples = check_positive_int("num_samples", num_samples)
-        if not math.isfinite(terminal_reward):
-            raise ValueError(f"terminal_reward must be finite, got {terminal_reward!r}.")
-        self.terminal_reward = float(terminal_reward)
+        self.terminal_reward = check_in_interval(
+            "terminal_reward", terminal_reward, -math.inf, math.inf, expected="finite"
+        )
         if model_dtype not in (None, torch.bfloat16, torch.float16):
             raise ValueError(
                 f"model_dtype must be None, torch.bfloat16 or torch.float16, got {model_dtype!r}."
@@ -234,8 +215,11 @@ class PlannerBase(TensorDictModuleBase):
         self.plan_key = unravel_key(plan_key)
         self.in_keys = [self.observation_key, self.is_init_key, self.plan_key]
         self.model_state_key = None if model_state_key is None else unravel_key(model_state_key)
+        #: The entries of the state a model step advances: the observation, the model state.
+        self.state_keys = [self.observation_key]
         if self.model_state_key is not None:
             self.in_keys.append(self.model_state_key)
+            self.state_keys.append(self.model_state_key)
         self.out_keys = [self.action_key, _next(plan_key)]
         low, high = _box_bounds(action_spec, self.action_key)
         self.action_dim = low.numel()
@@ -263,44 +247,58 @@ class PlannerBase(TensorDictModuleBase):
 
     # ---- scoring ----
 
+    def inference_model(self) -> TensorDictModuleBase:
+        """The world model a call plans with: the world model's ``frozen()`` snapshot when it
+        has that method and runs in its own dtype (no ``model_dtype``), else the world model.
+        """
+        frozen = getattr(self.world_model, "frozen", None)
+        if frozen is None or self.model_dtype is not None:
+            return self.world_model
+        return frozen()
+
+    def _as_state(self, observation: torch.Tensor | TensorDictBase) -> TensorDictBase:
+        """The state a model step advances, a TensorDict of batch size ``[]``: ``observation``
+        itself when it is a TensorDict (holding the observation and the model state), else
+        the observation tensor under ``observation_key``."""
+        if isinstance(observation, TensorDictBase):
+            return observation
+        return TensorDict(batch_size=[]).set(self.observation_key, observation)
+
+    def _model_step(
+        self, world_model: TensorDictModuleBase, state: TensorDictBase, action: torch.Tensor
+    ) -> TensorDictBase:
+        """One step of ``world_model`` from ``state`` (see :meth:`_as_state`): the next state,
+        its observation in the dtype of the state's."""
+        data = state.copy().set(self.action_key, action)
+        if self.model_dtype is None:
+            data = world_model(data)
+        else:
+            with torch.autocast(action.device.type, dtype=self.model_dtype):
+                data = world_model(data)
+        next_state = data.get("next").select(*self.state_keys)
+        next_observation = next_state.get(self.observation_key)
+        dtype = state.get(self.observation_key).dtype
+        return next_state.set(self.observation_key, next_observation.to(dtype))
+
     def predict(
         self, observation: torch.Tensor | TensorDictBase, action: torch.Tensor
     ) -> torch.Tensor | TensorDictBase:
-        """One world-model step through its TensorDict interface.
+        """One step of the world model itself through its TensorDict interface.
 
         Args:
             observation (Tensor or TensorDictBase): shape ``[*B, D]`` or ``[E, *B, D]``; with
-                ``model_state_key``, a TensorDict ``[*B]`` holding the observation and the
-                model state.
+                ``model_state_key``, a TensorDict holding the observation and the model state.
             action (Tensor): shape ``[*B, A]``.
 
         Returns:
             Tensor: the next observation, ``[*B, D]`` or ``[E, *B, D]``, in the dtype of
-            ``observation``; with ``model_state_key``, a TensorDict ``[*B]`` holding the next
+            ``observation``; with ``model_state_key``, a TensorDict holding the next
             observation and the next model state.
         """
-        with_state = isinstance(observation, TensorDictBase)
-        if with_state:
-            data = observation.copy()
-            observation = observation.get(self.observation_key)
-        else:
-            data = TensorDict(batch_size=[])
-            data.set(self.observation_key, observation)
-        data.set(self.action_key, action)
-        if self.model_dtype is None:
-            data = self.world_model(data)
-        else:
-            with torch.autocast(observation.device.type, dtype=self.model_dtype):
-                data = self.world_model(data)
-        next_observation = data.get(self.next_observation_key).to(observation.dtype)
-        if not with_state:
-            return next_observation
-        next_state = data.get(_next(self.model_state_key))
-        return (
-            data.empty()
-            .set(self.observation_key, next_observation)
-            .set(self.model_state_key, next_state)
-        )
+        next_state = self._model_step(self.world_model, self._as_state(observation), action)
+        if isinstance(observation, TensorDictBase):
+            return next_state
+        return next_state.get(self.observation_key)
 
     def step_reward(
         self, action: torch.Tensor, next_observation: torch.Tensor
@@ -333,7 +331,12 @@ class PlannerBase(TensorDictModuleBase):
             terminated = terminated.reshape(batch_shape).to(torch.bool)
         return reward.squeeze(-1), terminated
 
-    def returns(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def returns(
+        self,
+        observation: torch.Tensor | TensorDictBase,
+        actions: torch.Tensor,
+        world_model: TensorDictModuleBase | None = None,
+    ) -> torch.Tensor:
         """Predicted return ``R_k`` of each candidate sequence (paper, "Combining with Ensembles").
 
         ``R_k`` is the undiscounted sum over the horizon of the predicted rewards, averaged
@@ -342,25 +345,26 @@ class PlannerBase(TensorDictModuleBase):
 
         Args:
             observation (Tensor or TensorDictBase): the current observations, shape
-                ``[*B, D]``; with ``model_state_key``, a TensorDict ``[*B]`` holding them and
-                the model state.
+                ``[*B, D]``; with ``model_state_key``, a TensorDict holding them and the model
+                state ``[*B, S]``.
             actions (Tensor): the candidates, shape ``[*B, N, H, A]``.
+            world_model (TensorDictModuleBase, optional): the model to roll out. Defaults to
+                the world model itself.
 
         Returns:
             Tensor: shape ``[*B, N]``.
         """
-        if isinstance(observation, TensorDictBase):
-            state = observation.unsqueeze(-1).expand(*actions.shape[:-2])
-        else:
-            state = observation.unsqueeze(-2).expand(*actions.shape[:-2], observation.shape[-1])
+        world_model = self.world_model if world_model is None else world_model
+        start, candidates = self._as_state(observation), actions.shape[:-2]
+        state = TensorDict(batch_size=[])
+        for key in self.state_keys:
+            value = start.get(key)
+            state.set(key, value.unsqueeze(-2).expand(*candidates, value.shape[-1]))
         total = terminated = None
         for t in range(actions.shape[-2]):
             action = actions[..., t, :]
-            state = self.predict(state, action)
-            next_observation = (
-                state.get(self.observation_key) if isinstance(state, TensorDictBase) else state
-            )
-            reward, step_terminated = self.step_reward(action, next_observation)
+            state = self._model_step(world_model, state, action)
+            reward, step_terminated = self.step_reward(action, state.get(self.observation_key))
             if step_terminated is not None:
                 terminated = step_terminated if terminated is None else terminated | step_terminated
             if terminated is not None:
@@ -392,11 +396,16 @@ class PlannerBase(TensorDictModuleBase):
         shifted = torch.cat([previous_plan[..., 1:, :], previous_plan[..., -1:, :]], dim=-2)
         return shifted, previous_plan[..., 0, :]
 
-    def random_draws(
-        self, batch_shape: torch.Size, *shape: int, uniform: bool = False
-    ) -> torch.Tensor:
-        """Independent draws of shape ``[*B, *shape]`` from ``generator``, on the device of the
-        action box: standard normal, or uniform in ``[0, 1)`` if ``uniform``.
+    @property
+    def noise_shape(self) -> tuple[int, ...]:
+        """The shape of a call's noise after the batch dims: ``(N, H, A)`` unless the
+        subclass draws another."""
+        return (self.num_samples, self.horizon, self.action_dim)
+
+    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
+        """The random draws of one call, ``[*B, *noise_shape]``, from ``generator``, on the
+        device of the action box: standard normal, or uniform in ``[0, 1)`` if
+        ``uniform_noise``. Each environment of the batch draws its own.
 
         Examples:
             >>> import torch
@@ -408,60 +417,57 @@ class PlannerBase(TensorDictModuleBase):
             ...     unused, unused, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=8,
             ...     generator=torch.Generator().manual_seed(0),
             ... )
-            >>> draws = planner.random_draws(torch.Size([3]), 8, 5, 2)
-            >>> draws.shape
+            >>> noise = planner.sample_noise(torch.Size([3]))
+            >>> noise.shape  # [*B, N, H, A]
             torch.Size([3, 8, 5, 2])
-            >>> bool((draws[0] != draws[1]).all())  # each environment draws its own
+            >>> bool((noise[0] != noise[1]).all())  # each environment draws its own
             True
         """
-        sample = torch.rand if uniform else torch.randn
-        return sample(
-            (*batch_shape, *shape), generator=self.generator, device=self.action_low.device
-        )
-
-    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
-        """The random draws of one call, ``[*B, ...]`` (the rest of the shape set by the
-        subclass): each environment of the batch draws its own (:meth:`random_draws`)."""
-        raise NotImplementedError
+        sample = torch.rand if self.uniform_noise else torch.randn
+        shape = (*batch_shape, *self.noise_shape)
+        return sample(shape, generator=self.generator, device=self.action_low.device)
 
     def _optimize(
-        self,
-        observation: torch.Tensor,
-        plan: torch.Tensor,
-        last_action: torch.Tensor,
-        noise: torch.Tensor,
+        self, score: Score, plan: torch.Tensor, last_action: torch.Tensor, noise: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The optimized plan ``[*B, H, A]`` from the observation ``[*B, D]``, the warm start
-        ``plan`` ``[*B, H, A]``, the last executed action ``[*B, A]`` (see
-        :meth:`warm_start`) and the draws ``noise`` of :meth:`sample_noise`, and where every
-        candidate failed, bool ``[*B]`` (:func:`all_failed`)."""
+        """The optimized plan ``[*B, H, A]`` and where every candidate failed, bool ``[*B]``
+        (:func:`all_failed`).
+
+        Args:
+            score (callable): the returns ``[*B, N]`` of candidates ``[*B, N, H, A]``.
+            plan (Tensor): the warm start, ``[*B, H, A]`` (see :meth:`warm_start`).
+            last_action (Tensor): the action executed at the previous step, ``[*B, A]``.
+            noise (Tensor): the draws of :meth:`sample_noise`, ``[*B, *noise_shape]``.
+        """
         raise NotImplementedError
 
     def plan_step(
         self,
-        observation: torch.Tensor,
+        observation: torch.Tensor | TensorDictBase,
         previous_plan: torch.Tensor,
         is_init: torch.Tensor,
         noise: torch.Tensor,
+        world_model: TensorDictModuleBase | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One control step on tensors: warm start, optimize, take the first action.
 
-        The world model's weights are taken as fixed during the step (a
-        :func:`~pddm_torchrl.models.frozen_weights` block, traced with the step when compiled).
-
         Args:
-            observation (Tensor): shape ``[*B, D]``.
+            observation (Tensor or TensorDictBase): shape ``[*B, D]``; with
+                ``model_state_key``, a TensorDict holding it and the model state ``[*B, S]``.
             previous_plan (Tensor): shape ``[*B, H, A]``.
             is_init (Tensor): bool, shape ``[*B, 1]``.
-            noise (Tensor): the draws of :meth:`sample_noise`, shape ``[*B, ...]``.
+            noise (Tensor): the draws of :meth:`sample_noise`, shape ``[*B, *noise_shape]``.
+            world_model (TensorDictModuleBase, optional): the model to plan with. Defaults to
+                :meth:`inference_model`.
 
         Returns:
             action (Tensor, shape ``[*B, A]``), plan (Tensor, shape ``[*B, H, A]``) and the
             number of environments whose candidates all failed (long Tensor, shape ``[]``).
         """
-        with frozen_weights():
-            plan, last_action = self.warm_start(previous_plan, is_init)
-            plan, failed = self._optimize(observation, plan, last_action, noise)
+        world_model = self.inference_model() if world_model is None else world_model
+        score = functools.partial(self.returns, observation, world_model=world_model)
+        plan, last_action = self.warm_start(previous_plan, is_init)
+        plan, failed = self._optimize(score, plan, last_action, noise)
         plan = self.clip_to_box(plan)
         return plan[..., 0, :], plan, failed.sum()
 
@@ -497,12 +503,12 @@ class PlannerBase(TensorDictModuleBase):
                     f"The planner's world model needs {self.model_state_key!r} "
                     "(model_state_key) in the input: append make_tensordict_primer() to the env."
                 )
-            observation = TensorDict(
-                {self.observation_key: observation, self.model_state_key: model_state},
-                batch_size=batch_shape,
-            )
+            observation = self._as_state(observation).set(self.model_state_key, model_state)
         noise = self.sample_noise(batch_shape)
-        action, plan, failed = self._plan_step_fn()(observation, previous_plan, is_init, noise)
+        plan_step = self._plan_step_fn()
+        action, plan, failed = plan_step(
+            observation, previous_plan, is_init, noise, self.inference_model()
+        )
         self.failed_steps += failed
         tensordict.set(self.action_key, action)
         tensordict.set(_next(self.plan_key), plan)

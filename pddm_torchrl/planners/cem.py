@@ -5,15 +5,9 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data import TensorSpec
 
-from pddm_torchrl.planners.base import (
-    PlannerBase,
-    all_failed,
-    check_in_interval,
-    check_positive_int,
-)
+from pddm_torchrl.planners.base import PlannerBase, Score, all_failed
+from pddm_torchrl.validation import check_in_interval, check_positive_int
 
 
 class CEMPlanner(PlannerBase):
@@ -34,58 +28,46 @@ class CEMPlanner(PlannerBase):
     ``noise_std`` is in units of the half-width of the action box.
 
     Args:
-        world_model (TensorDictModuleBase): the dynamics, see
+        *args: ``world_model``, ``reward`` and ``action_spec``, see
             :class:`~pddm_torchrl.planners.base.PlannerBase`.
-        reward (TensorDictModuleBase): the reward module.
-        action_spec (Bounded): the action box.
 
     Keyword Args:
-        horizon (int): ``H``. Defaults to ``7``.
-        num_samples (int): ``N`` per iteration. Defaults to ``700``.
         num_elites (int): ``J``, at most ``num_samples``. Defaults to ``20``.
         iterations (int): ``M``. Defaults to ``3``.
         alpha (float): the smoothing factor of eq. 1, in ``(0, 1]``. Defaults to ``1.0``.
         noise_std (float): the initial standard deviation. Defaults to ``0.5``.
-        **kwargs: the other options of :class:`~pddm_torchrl.planners.base.PlannerBase`.
+        **kwargs: the options of :class:`~pddm_torchrl.planners.base.PlannerBase`
+            (``horizon``, ``num_samples`` per iteration, ``model_dtype``...).
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.data import Bounded
-        >>> model = TensorDictModule(
-        ...     lambda s, a: s + 0.1 * a, ["observation", "action"], [("next", "observation")]
-        ... )
-        >>> reward = TensorDictModule(
-        ...     lambda s: -s.norm(dim=-1, keepdim=True), [("next", "observation")],
-        ...     [("next", "reward")],
-        ... )
+        >>> from pddm_torchrl.models import EnsembleDynamics
+        >>> from pddm_torchrl.rewards import ValveReward
         >>> planner = CEMPlanner(
-        ...     model, reward, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=64,
-        ...     num_elites=8, generator=torch.Generator().manual_seed(0),
+        ...     EnsembleDynamics(observation_dim=21, action_dim=9, hidden_sizes=(32, 32)),
+        ...     ValveReward(),
+        ...     Bounded(-1.0, 1.0, shape=(9,)),
+        ...     num_samples=64,
+        ...     num_elites=8,
+        ...     iterations=2,
         ... )
-        >>> data = planner(TensorDict(observation=torch.ones(3, 2), batch_size=[3]))
-        >>> bool((data["action"] < 0).all())  # towards the origin
-        True
+        >>> action = planner(TensorDict(observation=torch.zeros(4, 21), batch_size=[4]))["action"]
+        >>> action.shape, bool((action.abs() <= 1).all())
+        (torch.Size([4, 9]), True)
     """
 
     def __init__(
         self,
-        world_model: TensorDictModuleBase,
-        reward: TensorDictModuleBase,
-        action_spec: TensorSpec,
-        *,
-        horizon: int = 7,
-        num_samples: int = 700,
+        *args,
         num_elites: int = 20,
         iterations: int = 3,
         alpha: float = 1.0,
         noise_std: float = 0.5,
         **kwargs,
     ):
-        super().__init__(
-            world_model, reward, action_spec, horizon=horizon, num_samples=num_samples, **kwargs
-        )
+        super().__init__(*args, **kwargs)
         self.num_elites = check_positive_int("num_elites", num_elites)
         if num_elites > self.num_samples:
             raise ValueError(
@@ -95,11 +77,10 @@ class CEMPlanner(PlannerBase):
         self.alpha = check_in_interval("alpha", alpha, 0.0, 1.0, open_low=True)
         self.noise_std = check_in_interval("noise_std", noise_std, 0.0, math.inf, open_low=True)
 
-    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
-        """Standard-normal draws of one call, shape ``[*B, M, N, H, A]``."""
-        return self.random_draws(
-            batch_shape, self.iterations, self.num_samples, self.horizon, self.action_dim
-        )
+    @property
+    def noise_shape(self) -> tuple[int, ...]:
+        """``(M, N, H, A)``: the draws of every iteration."""
+        return (self.iterations, self.num_samples, self.horizon, self.action_dim)
 
     def elites(self, candidates: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
         """The ``J`` candidates ``[*B, N, H, A]`` of highest ``returns`` ``[*B, N]``, shape
@@ -118,18 +99,14 @@ class CEMPlanner(PlannerBase):
         )
 
     def _optimize(
-        self,
-        observation: torch.Tensor,
-        plan: torch.Tensor,
-        last_action: torch.Tensor,
-        noise: torch.Tensor,
+        self, score: Score, plan: torch.Tensor, last_action: torch.Tensor, noise: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         mean = plan
         var = (self.noise_std * self.action_half_range).square().expand_as(plan)
         failed = torch.zeros(plan.shape[:-2], dtype=torch.bool, device=plan.device)
         for draws in noise.unbind(-4):  # [*B, N, H, A] per iteration
             candidates = self.clip_to_box(mean.unsqueeze(-3) + var.sqrt().unsqueeze(-3) * draws)
-            returns = self.returns(observation, candidates)
+            returns = score(candidates)
             failed = failed | all_failed(returns)
             mean, var = self.refit(mean, var, self.elites(candidates, returns))
         return mean, failed

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data import TensorSpec
 
-from pddm_torchrl.planners.base import PlannerBase, all_failed, check_in_interval
+from pddm_torchrl.planners.base import PlannerBase, Score, all_failed
+from pddm_torchrl.validation import check_in_interval
 
 
 def filter_matrix(horizon: int, beta: float) -> torch.Tensor:
@@ -54,14 +53,10 @@ class FilteredMPPIPlanner(PlannerBase):
     paper's equations.
 
     Args:
-        world_model (TensorDictModuleBase): the dynamics, see
+        *args: ``world_model``, ``reward`` and ``action_spec``, see
             :class:`~pddm_torchrl.planners.base.PlannerBase`.
-        reward (TensorDictModuleBase): the reward module.
-        action_spec (Bounded): the action box.
 
     Keyword Args:
-        horizon (int): ``H``. Defaults to ``7`` (Table 1).
-        num_samples (int): ``N``. Defaults to ``700`` (Table 1, hand tasks).
         gamma (float): the reward-weighting factor, ``> 0``. Defaults to ``20.0`` (baoding).
         beta (float): the filtering coefficient in ``(0, 1]`` (``1``: white noise).
             Defaults to ``0.7`` (Table 1, baoding).
@@ -72,48 +67,36 @@ class FilteredMPPIPlanner(PlannerBase):
             Defaults to ``0.3``.
         filter (str): ``"noise"`` (paper eq. 3-4) or ``"action"`` (the original code's
             filter on the actions). Defaults to ``"noise"``.
-        **kwargs: the other options of :class:`~pddm_torchrl.planners.base.PlannerBase`
-            (``terminal_reward``, ``model_dtype``, ``compile``, ``generator``, key names).
+        **kwargs: the options of :class:`~pddm_torchrl.planners.base.PlannerBase`
+            (``horizon``, ``num_samples``, ``model_dtype``, ``compile``, ``generator``...).
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.data import Bounded
-        >>> model = TensorDictModule(
-        ...     lambda s, a: s + 0.1 * a, ["observation", "action"], [("next", "observation")]
+        >>> def point_mass(position, push):
+        ...     return position + 0.1 * push
+        >>> def closeness_to_origin(position):
+        ...     return -position.norm(dim=-1, keepdim=True)
+        >>> dynamics = TensorDictModule(
+        ...     point_mass, in_keys=["observation", "action"], out_keys=[("next", "observation")]
         ... )
-        >>> reward = TensorDictModule(
-        ...     lambda s: -s.norm(dim=-1, keepdim=True), [("next", "observation")],
-        ...     [("next", "reward")],
-        ... )
-        >>> planner = FilteredMPPIPlanner(
-        ...     model, reward, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=256,
-        ...     gamma=10.0, generator=torch.Generator().manual_seed(0),
-        ... )
-        >>> data = TensorDict(observation=torch.ones(3, 2), batch_size=[3])
-        >>> data = planner(data)
-        >>> data["action"].shape, data["next", "_plan"].shape
-        (torch.Size([3, 2]), torch.Size([3, 5, 2]))
-        >>> bool((data["action"] < 0).all())  # towards the origin
-        True
-        >>> planner = FilteredMPPIPlanner(
-        ...     model, reward, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=256,
-        ...     gamma=10.0, filter="action", generator=torch.Generator().manual_seed(0),
-        ... )
-        >>> data = planner(TensorDict(observation=torch.ones(3, 2), batch_size=[3]))
-        >>> bool((data["action"] < 0).all())  # the original code's filter, from the centre
-        True
+        >>> score = TensorDictModule(closeness_to_origin, dynamics.out_keys, [("next", "reward")])
+        >>> for filter in ("noise", "action"):  # the paper's filter, the original code's
+        ...     planner = FilteredMPPIPlanner(
+        ...         dynamics, score, Bounded(-1.0, 1.0, shape=(2,)), horizon=5, num_samples=256,
+        ...         gamma=10.0, filter=filter, generator=torch.Generator().manual_seed(0),
+        ...     )
+        ...     data = planner(TensorDict(observation=torch.ones(3, 2), batch_size=[3]))
+        ...     print(tuple(data["next", "_plan"].shape), bool((data["action"] < 0).all()))
+        (3, 5, 2) True
+        (3, 5, 2) True
     """
 
     def __init__(
         self,
-        world_model: TensorDictModuleBase,
-        reward: TensorDictModuleBase,
-        action_spec: TensorSpec,
-        *,
-        horizon: int = 7,
-        num_samples: int = 700,
+        *args,
         gamma: float = 20.0,
         beta: float = 0.7,
         noise_std: float = 0.9,
@@ -122,9 +105,7 @@ class FilteredMPPIPlanner(PlannerBase):
         filter: str = "noise",
         **kwargs,
     ):
-        super().__init__(
-            world_model, reward, action_spec, horizon=horizon, num_samples=num_samples, **kwargs
-        )
+        super().__init__(*args, **kwargs)
         self.gamma = check_in_interval("gamma", gamma, 0.0, math.inf, open_low=True)
         self.beta = check_in_interval("beta", beta, 0.0, 1.0, open_low=True)
         self.noise_std = check_in_interval("noise_std", noise_std, 0.0, math.inf, open_low=True)
@@ -139,13 +120,9 @@ class FilteredMPPIPlanner(PlannerBase):
         self.register_buffer("time_filter", filter_matrix(self.horizon, self.beta))
         self.filter = filter
 
-    def sample_noise(self, batch_shape: torch.Size) -> torch.Tensor:
-        """Standard-normal draws ``u`` of one call, shape ``[*B, N, H, A]``."""
-        return self.random_draws(batch_shape, self.num_samples, self.horizon, self.action_dim)
-
     def filtered_noise(self, noise: torch.Tensor) -> torch.Tensor:
-        """Paper eq. 3-4: the filtered noise ``n`` ``[*B, N, H, A]`` from the standard-normal
-        draws ``[*B, N, H, A]`` of :meth:`sample_noise`, scaled here to ``u`` (by ``noise_std``,
+        """Paper eq. 3-4: the filtered noise ``n`` ``[*B, N, H, A]`` from the call's
+        standard-normal draws ``[*B, N, H, A]``, scaled here to ``u`` (by ``noise_std``,
         ``narrow_scale`` for the narrow samples and the half-width of the action box)."""
         scaled = noise * self.sample_std * self.action_half_range
         return torch.einsum("tk,...nka->...nta", self.time_filter, scaled)
@@ -192,13 +169,9 @@ class FilteredMPPIPlanner(PlannerBase):
         return torch.where(all_failed(returns).unsqueeze(-1), 1.0 / returns.shape[-1], weights)
 
     def _optimize(
-        self,
-        observation: torch.Tensor,
-        plan: torch.Tensor,
-        last_action: torch.Tensor,
-        noise: torch.Tensor,
+        self, score: Score, plan: torch.Tensor, last_action: torch.Tensor, noise: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         candidates = self.candidates(plan, last_action, noise)
-        returns = self.returns(observation, candidates)
+        returns = score(candidates)
         plan = torch.einsum("...n,...nha->...ha", self.weights(returns), candidates)
         return plan, all_failed(returns)

@@ -32,6 +32,7 @@ from pddm_torchrl.tasks.adroit import (
     hand_scene_spec,
 )
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
+from pddm_torchrl.validation import check_choice
 
 #: Control timestep (s) of Table 2.
 CONTROL_TIMESTEP = 0.1
@@ -117,11 +118,7 @@ def target_positions(step: int, direction: str = "ccw") -> np.ndarray:
 
 def direction_sign(direction: str) -> float:
     """``+1`` for ``"ccw"``, ``-1`` for ``"cw"``; anything else raises a ``ValueError``."""
-    if direction not in DIRECTIONS:
-        raise ValueError(
-            f"Unknown direction {direction!r}; accepted values are {sorted(DIRECTIONS)}."
-        )
-    return DIRECTIONS[direction]
+    return DIRECTIONS[check_choice("direction", direction, sorted(DIRECTIONS))]
 
 
 def swap_balls(observation: torch.Tensor) -> torch.Tensor:
@@ -219,18 +216,15 @@ class BaodingBalls(PDDMTask):
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Keyword Args:
-        max_joint_speed (float or None): the targets' rate limit (rad/s, see
-            :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
+        max_joint_speed (float or None): see :class:`~pddm_torchrl.tasks.base.PDDMTask`.
 
     Examples:
         >>> import numpy as np
         >>> env = load(random=0)
-        >>> observation = env.reset().observation
-        >>> bool(np.allclose(observation["target1_xy"], target_positions(0)[0]))
-        True
-        >>> observation = env.step(np.zeros(24)).observation
-        >>> bool(np.allclose(observation["target1_xy"], target_positions(1)[0]))
-        True
+        >>> targets = [env.reset().observation["target1_xy"]]
+        >>> targets.append(env.step(np.zeros(24)).observation["target1_xy"])
+        >>> [bool(np.allclose(xy, target_positions(t)[0])) for t, xy in enumerate(targets)]
+        [True, True]
     """
 
     zero_action_pose = ZERO_ACTION_POSE

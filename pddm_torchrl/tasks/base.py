@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import math
-import numbers
 from collections.abc import Mapping
 
 import mujoco
@@ -31,6 +30,7 @@ from dm_control.suite import base
 from dm_env import specs
 
 from pddm_torchrl.rewards import TaskReward
+from pddm_torchrl.validation import check_in_interval
 
 
 def physics_from_spec(spec) -> dm_mujoco.Physics:
@@ -75,16 +75,9 @@ def check_max_joint_speed(max_joint_speed) -> float | None:
     """
     if max_joint_speed is None:
         return None
-    if (
-        isinstance(max_joint_speed, numbers.Real)
-        and not isinstance(max_joint_speed, bool)
-        and math.isfinite(max_joint_speed)
-        and max_joint_speed > 0
-    ):
-        return float(max_joint_speed)
-    raise ValueError(
-        "max_joint_speed must be a positive finite number (rad/s) or None (no rate limit), "
-        f"got {max_joint_speed!r}."
+    expected = "a positive finite number (rad/s) or None (no rate limit)"
+    return check_in_interval(
+        "max_joint_speed", max_joint_speed, 0.0, math.inf, open_low=True, expected=expected
     )
 
 

@@ -29,6 +29,7 @@ from pddm_torchrl.tasks.adroit import (
     hand_scene_spec,
 )
 from pddm_torchrl.tasks.base import PDDMTask, make_control_environment, physics_from_spec
+from pddm_torchrl.validation import check_choice
 
 #: Control timestep (s) of Table 2.
 CONTROL_TIMESTEP = 0.1
@@ -104,11 +105,7 @@ def goal_names(num_goals: int) -> tuple[str, ...]:
         >>> goal_names(2)
         ('left_90', 'right_90')
     """
-    if num_goals not in GOAL_SETS:
-        raise ValueError(
-            f"Unknown num_goals {num_goals!r}; accepted values are {sorted(GOAL_SETS)}."
-        )
-    return GOAL_SETS[num_goals]
+    return GOAL_SETS[check_choice("num_goals", num_goals, sorted(GOAL_SETS))]
 
 
 def _add_cube(spec: mujoco.MjSpec) -> None:
@@ -252,22 +249,20 @@ def load(
     Keyword Args:
         num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right,
             up, down). Defaults to 2.
-        max_joint_speed (float or None): every control step keeps each joint's position
-            target within ``max_joint_speed * 0.1`` rad of the joint (rad/s, a positive finite
-            number). Defaults to 3, the original code's bound (0.3 rad per step); ``None``
-            switches the limit off.
+        max_joint_speed (float or None): the position targets' rate limit (rad/s, see
+            :class:`~pddm_torchrl.tasks.base.PDDMTask`). Defaults to 3 (0.3 rad a control
+            step), the original code's; ``None``: no limit.
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Examples:
-        >>> env = load(random=0)
-        >>> env.control_timestep()
-        0.1
+        >>> env = load(num_goals=8, random=0)
+        >>> len(env.task.goal_options), env.control_timestep()
+        (8, 0.1)
         >>> env.reset().observation["cube_quaternion"].shape
         (4,)
     """
     task = CubeReorientation(num_goals=num_goals, random=random, max_joint_speed=max_joint_speed)
-    physics = physics_from_spec(cube_scene_spec())
-    return make_control_environment(physics, task, CONTROL_TIMESTEP)
+    return make_control_environment(physics_from_spec(cube_scene_spec()), task, CONTROL_TIMESTEP)
 
 
 #: The reward module of this task.

@@ -109,24 +109,20 @@ def _set_collision(geoms: Sequence[mujoco.MjsGeom], bits: tuple[int, int]) -> No
 def _add_station(spec: mujoco.MjSpec) -> None:
     """Floor, lights, the plate's post (all visual only) and the task camera."""
     world = spec.worldbody
-    spec.add_texture(
-        name="sky",
-        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
-        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-        rgb1=[0.6, 0.7, 0.8],
-        rgb2=[0.1, 0.1, 0.15],
-        width=256,
-        height=256,
+    textures = (
+        ("sky", "SKYBOX", "GRADIENT", [0.6, 0.7, 0.8], [0.1, 0.1, 0.15]),
+        ("grid", "2D", "CHECKER", [0.55, 0.6, 0.65], [0.45, 0.5, 0.55]),
     )
-    spec.add_texture(
-        name="grid",
-        type=mujoco.mjtTexture.mjTEXTURE_2D,
-        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-        rgb1=[0.55, 0.6, 0.65],
-        rgb2=[0.45, 0.5, 0.55],
-        width=256,
-        height=256,
-    )
+    for name, kind, pattern, rgb1, rgb2 in textures:
+        spec.add_texture(
+            name=name,
+            type=getattr(mujoco.mjtTexture, f"mjTEXTURE_{kind}"),
+            builtin=getattr(mujoco.mjtBuiltin, f"mjBUILTIN_{pattern}"),
+            rgb1=rgb1,
+            rgb2=rgb2,
+            width=256,
+            height=256,
+        )
     material = spec.add_material(name="grid", texrepeat=[8, 8])
     material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
     floor = world.add_geom(
