@@ -284,14 +284,16 @@ BAODING_LAYOUT = ObservationLayout(
 class BaodingReward(TaskReward):
     """Baoding balls reward (paper, Table 2): both balls track their rotating targets.
 
-    With ``p_i`` the centre of ball ``i`` and ``g_i`` its target (the observed target ``x, y``
-    at the fixed height :attr:`target_height`):
+    With ``p_i`` the centre of ball ``i`` and ``g_i`` its observed target ``x, y``, the
+    original code's reading of Table 2's ``-5 ||objects_xyz - targets_xyz||`` (distances in the
+    palm plane, world ``x, y``; the targets have no height):
 
-    ``r = -5 (||p_1 - g_1|| + ||p_2 - g_2||) - 500 * 1(drop)``
+    ``r = -5 (||p_1,xy - g_1|| + ||p_2,xy - g_2||) - 500 * 1(drop)``
 
     where a drop is a ball centre below :attr:`drop_height`; a drop sets ``terminated``. A step
-    succeeds when both balls are within :attr:`success_distance` of their targets; an episode
-    succeeds when no ball dropped and at least :attr:`success_fraction` of its steps succeed.
+    succeeds when both balls are within :attr:`success_distance` of their targets placed at
+    :attr:`target_height` (3-D distances); an episode succeeds when no ball dropped and at
+    least :attr:`success_fraction` of its steps succeed.
 
     Keyword Args:
         observation_key, action_key, reward_key, terminated_key (NestedKey): as in
@@ -305,8 +307,8 @@ class BaodingReward(TaskReward):
         >>> observation[:, 30] = 0.01  # ball 2 is 1 cm from its target (0, 0, 0.167)
         >>> observation[1, 26] = 0.035  # ball 1 fell 0.132 m below its target
         >>> r, terminated = reward.compute(observation, torch.zeros(2, 24))
-        >>> r[0], r[1]
-        (tensor(-0.0500), tensor(-500.7100))
+        >>> r[0], r[1]  # ball 1's fall is not a horizontal distance: only the drop costs
+        (tensor(-0.0500), tensor(-500.0500))
         >>> terminated
         tensor([False,  True])
         >>> reward.success(observation)
@@ -319,8 +321,8 @@ class BaodingReward(TaskReward):
     distance_weight = 5.0
     #: Penalty of a drop.
     drop_penalty = 500.0
-    #: Height (m, world z) of the targets: the height of the ball centres at rest against the
-    #: hooked fingers of the zero-action pose (0.1666-0.1670).
+    #: Height (m, world z) of the targets in the success rule: the height of the ball centres
+    #: at rest against the hooked fingers of the zero-action pose (0.1666-0.1670).
     target_height = 0.167
     #: A ball whose centre is below this height (m, world z; 6.7 cm below rest) has dropped: a
     #: ball that falls from the hand lands on the table at z 0.029.
@@ -350,8 +352,15 @@ class BaodingReward(TaskReward):
             dim=-2,
         )
 
+    def horizontal_distances(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``||p_i,xy - g_i||`` (m) of each ball in the palm plane (world ``x, y``), shape
+        ``[*B, 2]``."""
+        offsets = self.ball_positions(next_observation)[..., :2] - self.targets_xy(next_observation)
+        return torch.linalg.vector_norm(offsets, dim=-1)
+
     def target_distances(self, next_observation: torch.Tensor) -> torch.Tensor:
-        """``||p_i - g_i||`` (m) of each ball, shape ``[*B, 2]``."""
+        """``||p_i - (g_i, target_height)||`` (m) of each ball (3-D, the success rule's),
+        shape ``[*B, 2]``."""
         targets_xy = self.targets_xy(next_observation)
         heights = torch.full_like(targets_xy[..., :1], self.target_height)
         targets = torch.cat([targets_xy, heights], dim=-1)
@@ -365,7 +374,7 @@ class BaodingReward(TaskReward):
         self, next_observation: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Table 2's baoding reward of ``next_observation`` ``[*B, 40]``; a drop terminates."""
-        distance = self.target_distances(next_observation).sum(-1)
+        distance = self.horizontal_distances(next_observation).sum(-1)
         dropped = self.dropped(next_observation)
         reward = -self.distance_weight * distance - self.drop_penalty * dropped.to(distance.dtype)
         return reward, dropped
@@ -393,11 +402,9 @@ class BaodingReward(TaskReward):
     def score(self, next_observation: torch.Tensor) -> torch.Tensor:
         """The original code's score ``-(d_1 + d_2)`` (m), shape ``[*B]``.
 
-        ``d_i`` is ball ``i``'s horizontal distance (world ``x, y``; heights ignored) to its
-        target.
+        ``d_i`` is ball ``i``'s :meth:`horizontal_distances` to its target.
         """
-        offsets = self.ball_positions(next_observation)[..., :2] - self.targets_xy(next_observation)
-        return -torch.linalg.vector_norm(offsets, dim=-1).sum(-1)
+        return -self.horizontal_distances(next_observation).sum(-1)
 
     @staticmethod
     def _pair_angle_changes(points_xy: torch.Tensor) -> torch.Tensor:

@@ -174,8 +174,8 @@ def test_env_targets_markers_and_reward_use_the_post_step_phase(direction):
             np.testing.assert_allclose(
                 env.physics.named.data.xpos[marker], [*target, TARGET_HEIGHT]
             )
-        distance = sum(
-            np.linalg.norm(timestep.observation[ball] - np.array([*target, TARGET_HEIGHT]))
+        distance = sum(  # horizontal distances, as the original code's reward
+            np.linalg.norm(timestep.observation[ball][:2] - target)
             for ball, target in zip(("ball1_position", "ball2_position"), targets, strict=True)
         )
         assert timestep.reward == pytest.approx(-5.0 * distance, abs=1e-5)
@@ -190,13 +190,14 @@ def test_reward_at_constructed_states():
     at_targets = observation_with_balls(
         (0.01, -0.2, TARGET_HEIGHT), (-0.03, -0.19, TARGET_HEIGHT), (0.01, -0.2), (-0.03, -0.19)
     )
-    # ball 1: 3-4-0 triangle in xy (5 cm); ball 2: 1.2 cm above its target
+    # ball 1: 3-4-0 triangle in xy (5 cm); ball 2: 1.2 cm above its target, which the
+    # horizontal distances of the reward ignore
     offset = observation_with_balls(
         (0.04, -0.16, TARGET_HEIGHT), (-0.03, -0.19, TARGET_HEIGHT + 0.012), (0.01, -0.2),
         (-0.03, -0.19),
     )  # fmt: skip
     r, terminated = reward.compute(torch.stack([at_targets, offset]), action)
-    torch.testing.assert_close(r, torch.tensor([0.0, -5.0 * (0.05 + 0.012)]))
+    torch.testing.assert_close(r, torch.tensor([0.0, -5.0 * 0.05]))
     assert not terminated.any()
 
 
@@ -206,9 +207,7 @@ def test_drop_threshold_terminates_and_costs_500():
     above = observation_with_balls((0.0, 0.0, DROP_HEIGHT + 0.001), (0.0, 0.0, TARGET_HEIGHT))
     r, terminated = reward.compute(torch.stack([below, above]), torch.zeros(24))
     assert terminated.tolist() == [True, False]
-    expected_below = -5.0 * (TARGET_HEIGHT - DROP_HEIGHT + 0.001) - 500.0
-    expected_above = -5.0 * (TARGET_HEIGHT - DROP_HEIGHT - 0.001)
-    torch.testing.assert_close(r, torch.tensor([expected_below, expected_above]))
+    torch.testing.assert_close(r, torch.tensor([-500.0, 0.0]))  # heights cost nothing else
 
 
 def test_per_step_success_needs_both_balls_within_2cm():
