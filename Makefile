@@ -12,13 +12,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install --upgrade pip
 	# The CPU wheel of torch first: an unpinned resolve would fetch a CUDA build.
 	$(PY) -m pip install "torch==2.13.0"
-	$(PY) -m pip install -e ".[dev]"
+	$(PY) -m pip install -e ".[dev,ray]"
 	touch $@
 
 venv: $(VENV)/.installed
 
 run: venv
-	$(PY) recipes/train.py +task=valve profile=quick
+	$(PY) recipes/train.py +task=valve profile=demo
 
 demo: venv
 	$(PY) recipes/demo.py

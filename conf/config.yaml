@@ -23,6 +23,7 @@ runs_root: runs
 run_dir: ${hydra:runtime.output_dir}
 eval_episodes: 0              # extra evaluation episodes per iteration (0: report the collected ones)
 video: false                  # write an mp4 of one evaluation episode per iteration
+final_video: false            # write final_policy.mp4, one episode of the final planner, when the run ends
 retain_freed_memory: true     # glibc keeps freed blocks for reuse (fp32 planning 12-24% faster; pddm_torchrl/memory.py)
 
 hydra:

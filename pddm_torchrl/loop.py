@@ -9,19 +9,21 @@ from __future__ import annotations
 
 import functools
 import math
+import random
 import time
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors import BaseCollector, Collector, MultiSyncCollector
 from torchrl.collectors.utils import split_trajectories
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from tqdm import tqdm
 
-from pddm_torchrl.envs import make_env, make_reward
+from pddm_torchrl.envs import control_timestep, make_env, make_reward
 from pddm_torchrl.models import EnsembleDynamics, SimulatorDynamics, SymmetryAugmentation
 from pddm_torchrl.planners import (
     CEMPlanner,
@@ -149,16 +151,16 @@ def make_buffer(capacity: int) -> TensorDictReplayBuffer:
     return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=500)
 
 
-def make_collector(
-    cfg: DictConfig, env_fn, policy, frames_per_batch: int
-) -> Collector | MultiSyncCollector:
+def make_collector(cfg: DictConfig, env_fn, policy, frames_per_batch: int) -> BaseCollector:
     """An endless collector of batches of ``frames_per_batch`` transitions.
 
-    ``cfg.name``: ``single`` (one in-process :class:`~torchrl.collectors.Collector`) or
+    ``cfg.name``: ``single`` (one in-process :class:`~torchrl.collectors.Collector`),
     ``multi_sync`` (:class:`~torchrl.collectors.MultiSyncCollector` over ``cfg.num_workers``
-    processes). Environments restart at each batch, so a batch holds whole rollouts. The envs
-    of ``env_fn`` carry the policy's primer themselves (``make_batched_env``'s
-    ``env_transform``), so the collector adds no transform.
+    processes) or ``ray`` (``cfg.num_workers`` Ray actors on a local or running cluster,
+    :func:`pddm_torchrl.distributed.make_ray_collector`). Environments restart at each batch,
+    so a batch holds whole rollouts. The envs of ``env_fn`` carry the policy's primer
+    themselves (``make_batched_env``'s ``env_transform``), so the collector adds no transform.
+    ``update_policy_weights_()`` ships the policy's parameters and buffers to every worker.
     """
     common = dict(
         frames_per_batch=frames_per_batch,
@@ -170,7 +172,24 @@ def make_collector(
         return Collector(env_fn, policy, **common)
     if cfg.name == "multi_sync":
         return MultiSyncCollector([env_fn] * cfg.num_workers, policy, **common)
-    raise ValueError(f"collector.name must be 'single' or 'multi_sync', got {cfg.name!r}.")
+    if cfg.name == "ray":
+        try:
+            from pddm_torchrl.distributed import make_ray_collector
+        except ModuleNotFoundError as error:
+            if error.name != "ray":
+                raise
+            raise ModuleNotFoundError(
+                'collector=ray needs the ray extra: pip install -e ".[ray]"', name="ray"
+            ) from error
+        return make_ray_collector(
+            cfg,
+            env_fn,
+            policy,
+            frames_per_batch,
+            reset_at_each_iter=True,
+            collector_kwargs={"auto_register_policy_transforms": False},
+        )
+    raise ValueError(f"collector.name must be 'single', 'multi_sync' or 'ray', got {cfg.name!r}.")
 
 
 class CollectionProgress(TensorDictModuleBase):
@@ -181,7 +200,8 @@ class CollectionProgress(TensorDictModuleBase):
     wall-clock milliseconds of the batch's policy calls (one call plans every env of the batch
     for one step); outside a batch, and in the copies that worker processes of a
     multi-process collector receive (the bar is not pickled), calls are passed through
-    silently and :meth:`close` returns ``nan``.
+    silently and :meth:`close` returns ``nan``. The bar is drawn only where stderr is a
+    terminal (the timing is kept either way) and is cleared when it ends under another bar.
 
     Args:
         policy (TensorDictModuleBase): the wrapped policy (its primer and weights are found by
@@ -198,7 +218,9 @@ class CollectionProgress(TensorDictModuleBase):
         self._calls, self._seconds = 0, 0.0
 
     def start(self, total: int) -> None:
-        self._bar = tqdm(total=total, desc=self.desc, unit="step")
+        # disable=None: no bar where stderr is not a terminal (a log file gets no redraws);
+        # leave=None: the bar is cleared when it ends below another (the iterations' bar).
+        self._bar = tqdm(total=total, desc=self.desc, unit="step", disable=None, leave=None)
         self._calls, self._seconds = 0, 0.0
 
     def close(self) -> float:
@@ -219,6 +241,38 @@ class CollectionProgress(TensorDictModuleBase):
         self._calls += 1
         self._bar.update(tensordict.numel())
         return tensordict
+
+
+def seed_iteration(seed: int, iteration: int, collectors=()) -> None:
+    """Seed every random source of one iteration from ``(seed, iteration)`` alone.
+
+    ``torch``'s, ``numpy``'s and ``random``'s global RNGs (the fit's initial weights, split and
+    minibatch orders; the planners' and the random-walk policy's noise in this process) and the
+    envs of each collector (:meth:`~torchrl.collectors.BaseCollector.set_seed`, which also
+    seeds the global RNGs of a multi-process collector's workers) each get a seed drawn from
+    ``numpy.random.SeedSequence([seed, iteration])``. So an iteration draws the same numbers
+    whether the run went through the iterations before it in this process or resumed from a
+    checkpoint: a killed-and-resumed run produces the metrics of an uninterrupted one.
+
+    Args:
+        seed (int): the run's seed (non-negative).
+        iteration (int): the iteration (``0``: the seed data).
+        collectors (sequence of collectors): the collectors the iteration draws from, each
+            seeded from its own stream.
+
+    Examples:
+        >>> seed_iteration(0, 3)
+        >>> first = torch.rand(2)
+        >>> seed_iteration(0, 3)
+        >>> torch.equal(first, torch.rand(2))
+        True
+    """
+    seeds = np.random.SeedSequence([seed, iteration]).generate_state(1 + len(collectors))
+    torch.manual_seed(int(seeds[0]))
+    np.random.seed(int(seeds[0]))
+    random.seed(int(seeds[0]))
+    for collector, collector_seed in zip(collectors, seeds[1:], strict=True):
+        collector.set_seed(int(collector_seed))
 
 
 def make_random_collector(
@@ -318,7 +372,7 @@ def evaluate_episodes(
         rollout = env.rollout(episode_length, planner, break_when_any_done=True)
         if render and episode == 0:
             frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
-            write_mp4(frames, video_path, fps=1 / env.base_env._env.control_timestep())
+            write_mp4(frames, video_path, fps=1 / control_timestep(env))
         rollouts.append(rollout.exclude("pixels", ("next", "pixels")))
     env.close()
     batch = torch.cat(rollouts)

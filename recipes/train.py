@@ -7,22 +7,29 @@
 
 Every run directory holds the resolved config, ``metrics.csv`` (rewritten after each
 checkpoint), a verified atomic checkpoint (``pddm_torchrl/checkpoint.py``) written after every
-iteration, and ``.lock``, held by the process training the run.
+iteration, and ``.lock``, held by the process training the run. When the run ends it also holds
+``learning_curve.png`` (``pddm_torchrl/report.py``, as ``recipes/plot.py`` draws it) and, with
+``final_video=true``, ``final_policy.mp4``, one episode of the final planner; the last lines
+printed sum the run up and give the commands to evaluate, resume and plot it.
+
+Every random draw of iteration ``i`` is seeded from ``(seed, i)`` (``loop.seed_iteration``), so
+a resumed run repeats the metrics of an uninterrupted one. Progress: one line per iteration
+(success, time left); where stderr is a terminal, bars of the iterations, the fit's epochs and
+the collection's env steps as well.
 """
 
 from __future__ import annotations
 
 import functools
 import pathlib
-import random
+import sys
 import time
 
 import hydra
-import numpy as np
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
+from tqdm import tqdm
 
 from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import (
@@ -43,10 +50,18 @@ from pddm_torchrl.loop import (
     make_buffer,
     make_collector,
     make_random_collector,
+    seed_iteration,
     write_metrics_csv,
 )
 from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import fit, make_optimizer
+from pddm_torchrl.report import duration, plot_runs, run_summary
+
+
+def say(line: str) -> None:
+    """Print ``line`` above the progress bars, at once (a log file gets it when it happens)."""
+    tqdm.write(line)
+    sys.stdout.flush()
 
 
 def resolve_run(cfg: DictConfig, command_line: list[str]) -> tuple[pathlib.Path, DictConfig, bool]:
@@ -55,7 +70,8 @@ def resolve_run(cfg: DictConfig, command_line: list[str]) -> tuple[pathlib.Path,
     ``resume=true`` picks the newest run of the task under ``runs_root``; a path picks that
     run. A resumed run keeps its saved config (the other settings of the command line are
     ignored), except ``iterations`` where ``command_line`` sets it (a run can be extended) and
-    the process setting ``retain_freed_memory``.
+    the process setting ``retain_freed_memory``; top-level settings newer than the run take
+    their current values.
     """
     if cfg.resume is False:
         return pathlib.Path(cfg.run_dir), cfg, False
@@ -71,21 +87,25 @@ def resolve_run(cfg: DictConfig, command_line: list[str]) -> tuple[pathlib.Path,
     if "iterations" in configuration.overridden_keys(command_line):
         saved.iterations = cfg.iterations
     saved.retain_freed_memory = cfg.retain_freed_memory
+    for key in cfg.keys() - saved.keys():
+        saved[key] = cfg[key]
     return run_dir, saved, True
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
+    started = time.perf_counter()
     configuration.require_task(cfg)
     command_line = list(HydraConfig.get().overrides.task)
+    task_choice = HydraConfig.get().runtime.choices["task"]  # cube8: task.name is cube
     configuration.apply_profile(cfg, command_line)
     hydra_dir = pathlib.Path(cfg.run_dir)  # made by Hydra before the config is read
     try:
-        run_dir, cfg, resuming = resolve_run(cfg, command_line)
         configuration.validate(cfg)
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
+        run_dir, cfg, resuming = resolve_run(cfg, command_line)
+        if resuming:
+            configuration.validate(cfg)
+        seed_iteration(cfg.seed, 0)  # the initial weights
         task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
         learned = OmegaConf.select(cfg, "model.fit", default=True)  # false: the simulator
         # Built before anything is written: bad task options or planner settings stop here.
@@ -136,11 +156,12 @@ def main(cfg: DictConfig) -> None:
         state = load_checkpoint(run_dir, model=model, buffer=dataset)
         if learned:
             optimizer.load_state_dict(state["optimizer"])
+        say(f"[{task}] resuming {run_dir} after iteration {state['iteration']} of {cfg.iterations}")
     elif not learned:  # a perfect model needs no data
         state = {"iteration": 0, "metrics": [], "wall_clock": 0.0, "optimizer": None}
     else:
         seed_collector = random_collector(cfg.random_rollouts, cfg.random_rollout_length)
-        seed_collector.set_seed(cfg.seed)
+        seed_iteration(cfg.seed, 0, [seed_collector])
         seed_data = next(iter(seed_collector))
         seed_collector.shutdown()
         dataset.extend(seed_data.reshape(-1))
@@ -148,20 +169,23 @@ def main(cfg: DictConfig) -> None:
         state["seed_data"] = episode_metrics(seed_data, reward)
         state["optimizer"] = optimizer.state_dict()
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
-        print(
+        say(
             f"[{task}] seed data: {len(dataset)} random-walk steps, mean episode length "
             f"{state['seed_data']['episode_length']:.1f} of {cfg.random_rollout_length}"
         )
 
     policy = CollectionProgress(planner)  # a progress bar of env steps (in this process)
     collector = make_collector(cfg.collector, env_fn, policy, frames_per_batch=R * T)
-    collector.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1))
     batches = iter(collector)
+    collectors = [collector]
     if extra_random is not None:
-        extra_random.set_seed(cfg.seed + 1_000 * (state["iteration"] + 1) + 500)
+        collectors.append(extra_random)
         random_batches = iter(extra_random)
+    # disable=None: drawn only where stderr is a terminal (a log file gets the lines of say).
+    bar = tqdm(total=cfg.iterations, initial=state["iteration"], desc=task, unit="it", disable=None)
     for iteration in range(state["iteration"] + 1, cfg.iterations + 1):
         start = time.perf_counter()
+        seed_iteration(cfg.seed, iteration, collectors)
         # line 3: train the ensemble f_theta on D (normalizers refreshed from D).
         if learned:
             losses = fit(
@@ -230,14 +254,39 @@ def main(cfg: DictConfig) -> None:
         save_checkpoint(run_dir, model=model, buffer=dataset, state=state, config=cfg)
         # After the checkpoint: metrics.csv never lists an iteration a resume would redo.
         write_metrics_csv(run_dir / "metrics.csv", state["metrics"])
-        print(
-            f"[{task}] iteration {iteration}: reward {metrics['episode_reward']:.1f}, "
-            f"success {metrics['success_rate']:.2f}, drops {metrics['drop_rate']:.2f}, "
-            f"{metrics['env_steps']} env steps, {state['wall_clock']:.0f} s"
+        bar.update()
+        bar.set_postfix(success=f"{metrics['success_rate']:.2f}")
+        left = (cfg.iterations - iteration) * (time.perf_counter() - start)  # at this pace
+        say(
+            f"[{task}] iteration {iteration}/{cfg.iterations}: "
+            f"success {metrics['success_rate']:.2f}, reward {metrics['episode_reward']:.1f}, "
+            f"drops {metrics['drop_rate']:.2f}, {metrics['env_steps']} env steps, "
+            f"{duration(state['wall_clock'])}" + (f", ~{duration(left)} left" if left else "")
         )
+    bar.close()
     collector.shutdown()
     if extra_random is not None:
         extra_random.shutdown()
+
+    files = {}
+    if state["metrics"]:
+        title = f"{task_choice}, seed {cfg.seed}"
+        files["learning curve"] = plot_runs([run_dir], run_dir / "learning_curve.png", title)
+    if cfg.final_video:
+        files["final policy"] = run_dir / "final_policy.mp4"
+        evaluate_episodes(
+            planner,
+            task,
+            dict(cfg.task.eval_options),
+            episodes=1,
+            episode_length=T,
+            seed=cfg.seed + cfg.iterations + 1,
+            reward=reward,
+            video_path=files["final policy"],
+        )
+    elapsed = time.perf_counter() - started
+    say(run_summary(run_dir, state["metrics"], task=task_choice, wall_clock=state["wall_clock"],
+                    elapsed=elapsed, files=files))  # fmt: skip
 
 
 if __name__ == "__main__":

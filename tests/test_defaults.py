@@ -13,7 +13,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from pddm_torchrl.config import CONF_DIR, apply_profile, known_tasks, validate
+from pddm_torchrl.config import CONF_DIR, apply_profile, cpu_has_amx, known_tasks, validate
 from pddm_torchrl.loop import make_agent, make_batched_env, make_random_collector
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -58,6 +58,19 @@ def test_default_seed_data_collects_whole_random_walk_batches(task):
     assert len(steps) > 0 and steps.max() <= cfg.random_policy.speed_max + 1e-5
 
 
+def test_make_run_trains_the_demo_profile_in_the_precision_of_the_cpu():
+    makefile = (ROOT / "Makefile").read_text()
+    (recipe,) = re.findall(r"^run:.*\n\t(.*)", makefile, flags=re.M)
+    assert recipe == "$(PY) recipes/train.py +task=valve profile=demo"
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = compose("config", ["+task=valve", "profile=demo"])
+    apply_profile(cfg, ["+task=valve", "profile=demo"])
+    validate(cfg)
+    assert cfg.final_video and cfg.planner.gamma == 5 and cfg.model.warm_start
+    dtype = "bfloat16" if cpu_has_amx() else None
+    assert cfg.planner.model_dtype == dtype and cfg.model.fit_dtype == dtype
+
+
 def readme_training_commands() -> list[list[str]]:
     """The README's `recipes/train.py` command lines that need no placeholder."""
     text = (ROOT / "README.md").read_text()
@@ -80,7 +93,7 @@ def test_the_readme_names_the_documented_commands():
 )
 def test_readme_training_command_runs_as_written(arguments, tmp_path):
     """Each command, with only ``runs_root`` added, gets through its config, builds its run
-    and writes a complete checkpoint (the seed data; a resumed run: its first fit begins)."""
+    and writes a complete checkpoint (the seed data; a resumed run: it says it resumes)."""
     resume = "resume=true" in arguments
     if resume:  # resume needs a run to continue: make one with the same task
         task = next(argument for argument in arguments if argument.startswith("+task="))
@@ -103,7 +116,7 @@ def test_readme_training_command_runs_as_written(arguments, tmp_path):
         while time.time() < deadline and process.poll() is None and not ready:
             time.sleep(0.5)
             if resume:
-                ready = re.search(r"fit:", log.read_text()) is not None
+                ready = re.search(r"\] resuming ", log.read_text()) is not None
             else:
                 ready = any(
                     path.stat().st_mtime >= started

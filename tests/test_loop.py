@@ -28,7 +28,13 @@ def base_config(**task):
             "random_rollouts_per_iteration": 1,
             "num_envs": 2,
             "eval_episodes": 0,
+            "video": False,
+            "final_video": False,
             "retain_freed_memory": True,
+            "resume": False,
+            "runs_root": "runs",
+            "run_dir": "runs/valve/x",
+            "random_policy": {"speed_min": 0.4, "speed_max": 0.5, "hold": 3},
             "task": {"rollouts_per_iteration": 4, "rollout_length": 10, **task},
             "planner": {"name": "mppi", "horizon": 7, "num_samples": 10},
             "model": {"epochs": 2, "batch_size": 500},
@@ -84,11 +90,37 @@ def test_profile_applies_except_where_the_command_line_spoke():
             r"logger.backend must be one of \['csv', 'wandb', 'tensorboard'\]",
         ),
         ("planner.gama", 5, r"unknown planner key\(s\) \['gama'\] for planner 'mppi'.*'gamma'"),
+        ("foo", 1, r"unknown top-level key\(s\) \['foo'\]; accepted keys: \[.*'seed'"),
+        ("seed", 2**32, r"seed must be below 2\*\*32"),
+        ("seed", 1.5, "seed must be a non-negative integer"),
+        ("video", "yes", "video must be true or false"),
+        ("final_video", 1, "final_video must be true or false"),
+        ("resume", 5, "resume must be true, false or a run directory, got 5"),
+        ("runs_root", "", "runs_root must be a non-empty path"),
+        ("random_policy.hold", 0, "random_policy.hold must be a positive integer"),
+        ("random_policy.speed", 1, r"unknown random_policy key\(s\) \['speed'\].*'speed_max'"),
+        ("task.rollouts", 3, r"unknown task key\(s\) \['rollouts'\].*'rollouts_per_iteration'"),
+        ("task.noise_std", 0.3, None),  # read by the planner group: accepted for every task
+        ("model.hiden_sizes", [8], r"unknown model key\(s\) \['hiden_sizes'\] for model 'ens"),
+        ("model.name", "gp", r"Unknown model.name 'gp'; accepted values are \['ensemble'"),
+        ("model.hidden_sizes", [64, 0], "model.hidden_sizes must be a list of positive integers"),
+        ("model.lr", float("inf"), r"model.lr must be a finite number in \(0.0, inf\)"),
+        ("model.validation_fraction", 1.0, r"validation_fraction must be .* in \[0.0, 1.0\)"),
+        ("model.warm_start", "no", "model.warm_start must be true or false"),
+        ("model.fit_dtype", "int8", "model.fit_dtype must be one of"),
+        ("collector.name", "async", r"Unknown collector.name 'async'; accepted .*'multi_sync'"),
+        ("collector.workers", 2, r"unknown collector key\(s\) \['workers'\] for collector"),
+        ("collector.env_batch", "thread", r"Unknown collector.env_batch 'thread'"),
+        ("logger.projet", "x", r"unknown logger key\(s\) \['projet'\] for logger backend 'csv'"),
+        ("profile.override", {}, r"unknown profile key\(s\) \['override'\]"),
     ],
 )
 def test_validate_names_the_bad_key(key, value, message):
     cfg = base_config()
     OmegaConf.update(cfg, key, value, force_add=True)
+    if message is None:
+        validate(cfg)
+        return
     with pytest.raises(ValueError, match=message):
         validate(cfg)
 
@@ -148,7 +180,7 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="No complete checkpoint"):
         find_checkpoint(tmp_path / "checkpoint")
-    with pytest.raises(ValueError, match="observation"):
+    with pytest.raises(RuntimeError, match="size mismatch for observation_normalizer"):
         load_checkpoint(tmp_path, model=EnsembleDynamics(6, 2, hidden_sizes=(8,)), buffer=buffer)
     for folder in ("checkpoint", "checkpoint.prev"):  # both damaged: nothing to fall back to
         (tmp_path / folder / "state.pt").write_bytes(b"not a checkpoint")

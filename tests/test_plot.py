@@ -1,21 +1,16 @@
-"""recipes/plot.py: learning curves from run directories."""
+"""Learning curves from run directories: pddm_torchrl.report and its front, recipes/plot.py."""
 
-import importlib.util
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
 from pddm_torchrl.loop import write_metrics_csv
+from pddm_torchrl.report import plot_runs, run_summary
 
-PLOT = pathlib.Path(__file__).resolve().parents[1] / "recipes" / "plot.py"
-
-
-@pytest.fixture(scope="module")
-def plot():
-    spec = importlib.util.spec_from_file_location("plot_recipe", PLOT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def fake_run(path: pathlib.Path, with_length: bool = True) -> pathlib.Path:
@@ -29,16 +24,45 @@ def fake_run(path: pathlib.Path, with_length: bool = True) -> pathlib.Path:
     return path
 
 
-def test_plots_chosen_panels_of_several_runs(plot, tmp_path):
+def test_plots_chosen_panels_of_several_runs(tmp_path):
     runs = [fake_run(tmp_path / "a"), fake_run(tmp_path / "b")]
-    out = tmp_path / "curve.png"
-    plot.plot_runs(runs, out, panels=("episode_reward", "episode_length", "drop_rate"))
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = plot_runs(runs, tmp_path / "curve.png", panels=("episode_reward", "drop_rate"))
+    assert out.read_bytes()[:8] == PNG
 
 
-def test_unknown_panel_and_missing_column_are_named(plot, tmp_path):
+def test_unknown_panel_and_missing_column_are_named(tmp_path):
     run = fake_run(tmp_path / "old", with_length=False)
     with pytest.raises(ValueError, match="Unknown panels \\['return'\\]"):
-        plot.plot_runs([run], tmp_path / "x.png", panels=("return",))
+        plot_runs([run], tmp_path / "x.png", panels=("return",))
     with pytest.raises(KeyError, match="no column \\['episode_length'\\]"):
-        plot.plot_runs([run], tmp_path / "x.png", panels=("episode_length",))
+        plot_runs([run], tmp_path / "x.png", panels=("episode_length",))
+
+
+def test_the_recipe_plots_through_the_package(tmp_path):
+    run = fake_run(tmp_path / "a")
+    out = tmp_path / "figures" / "curve.png"
+    subprocess.run(
+        [sys.executable, "recipes/plot.py", str(run), "--out", str(out), "--panels",
+         "episode_length"],
+        cwd=ROOT, check=True, capture_output=True, timeout=120,
+    )  # fmt: skip
+    assert out.read_bytes()[:8] == PNG
+
+
+def test_summary_skips_nan_success_and_names_the_files():
+    rows = [
+        {"iteration": 1, "env_steps": 10, "success_rate": float("nan")},
+        {"iteration": 2, "env_steps": 20, "success_rate": 0.25},
+        {"iteration": 3, "env_steps": 30, "success_rate": 0.0},
+    ]
+    text = run_summary(
+        "/x/run", rows, task="cube8", wall_clock=30.0, elapsed=42.0, files={"video": "/x/v.mp4"}
+    )
+    assert text.splitlines()[0] == (
+        "[cube8] 3 iterations, 30 env steps, 30 s: success best 0.25 (iteration 2), last 0.00"
+    )
+    assert "  video           /x/v.mp4" in text and "  this process    42 s in all" in text
+    assert "train.py +task=cube8 resume=/x/run iterations=13" in text
+    assert run_summary("/x/run", [], task="valve", wall_clock=0.0).startswith(
+        "[valve] no iterations"
+    )

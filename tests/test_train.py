@@ -3,10 +3,13 @@
 import csv
 import fcntl
 import os
+import pty
 import re
 import signal
+import struct
 import subprocess
 import sys
+import termios
 import time
 from pathlib import Path
 
@@ -43,8 +46,8 @@ def only_run(root: Path, task: str) -> Path:
 
 @pytest.mark.parametrize("task", TINY_TASKS)
 def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
-    extra = ["video=true"] if task == "valve" else []
-    train(f"+task={task}", "profile=tiny", f"runs_root={tmp_path}", *extra)
+    extra = ["video=true", "final_video=true"] if task == "valve" else []
+    result = train(f"+task={task}", "profile=tiny", f"runs_root={tmp_path}", *extra)
     env_task = task.split("8")[0].removesuffix("_arbitrary")
     run_dir = only_run(tmp_path, env_task)
     rows = read_metrics(run_dir)
@@ -53,9 +56,45 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
     assert all(row["train_loss"] not in ("", "nan") for row in rows)
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=False)
     assert state["iteration"] == 2
+    assert (run_dir / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    # Not a terminal: plain lines, one per iteration, no bars; then the summary.
+    output = result.stdout + result.stderr
+    assert "\r" not in output and "fit:" not in output and "collect:" not in output
+    assert re.search(rf"\[{env_task}\] iteration 2/2: success \d\.\d\d, .* env steps", output)
+    assert f"+task={task} resume=" in output and f"{run_dir}/learning_curve.png" in output
     if extra:
         videos = sorted((run_dir / "videos").glob("*.mp4"))
         assert len(videos) == 2 and all(video.stat().st_size > 0 for video in videos)
+        assert (run_dir / "final_policy.mp4").stat().st_size > 0
+
+
+def test_a_terminal_gets_nested_progress_bars(tmp_path):
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # 24 x 120
+    process = subprocess.Popen(
+        [sys.executable, "recipes/train.py", "+task=valve", "profile=tiny", "iterations=1"]
+        + [f"runs_root={tmp_path}"],
+        cwd=ROOT,
+        stdout=follower,
+        stderr=follower,
+    )
+    os.close(follower)
+    output = b""
+    while True:
+        try:
+            chunk = os.read(leader, 1 << 16)
+        except OSError:  # the terminal closed with the process
+            break
+        if not chunk:
+            break
+        output += chunk
+    os.close(leader)
+    assert process.wait(timeout=600) == 0, output[-2000:]
+    text = output.decode(errors="replace")
+    # the bar of the iterations (\x1b[A: the cursor goes up to it from the fit's and the
+    # collection's bars under it), and the line of the iteration above them
+    assert "valve:" in text and "fit:" in text and "collect:" in text and "\x1b[A" in text
+    assert "[valve] iteration 1/1: success" in text
 
 
 def test_simulator_model_run_plans_with_the_physics_and_fits_nothing(tmp_path):
@@ -106,6 +145,24 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     assert resumed["iteration"] == done + 2
 
 
+#: metrics.csv columns that time the run: the only ones a resumed run may change.
+TIMINGS = {"planner_ms_per_step", "fit_seconds", "collect_seconds", "wall_clock"}
+
+
+def test_a_resumed_run_repeats_the_metrics_of_an_uninterrupted_one(tmp_path):
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    train("+task=valve", "profile=tiny", f"runs_root={whole}")
+    train("+task=valve", "profile=tiny", "iterations=1", f"runs_root={split}")
+    train("+task=valve", "iterations=2", "resume=true", f"runs_root={split}")
+
+    def untimed(run_root):
+        rows = read_metrics(only_run(run_root, "valve"))
+        return [{key: value for key, value in row.items() if key not in TIMINGS} for row in rows]
+
+    assert [row["iteration"] for row in untimed(split)] == ["1", "2"]
+    assert untimed(split) == untimed(whole)
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
@@ -124,6 +181,9 @@ def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
         (["+task=valve", "seed=-1"], "seed must be a non-negative integer"),
         (["+task=valve", "logger.backend=foo"], "logger.backend must be one of"),
         (["+task=valve", "+planner.gama=5"], r"unknown planner key\(s\) \['gama'\].*'gamma'"),
+        (["+task=valve", "+foo=1"], r"unknown top-level key\(s\) \['foo'\]; accepted keys: \["),
+        (["+task=valve", "+model.hiden=3"], r"unknown model key\(s\) \['hiden'\].*'hidden_sizes'"),
+        (["+task=valve", "resume=5"], "resume must be true, false or a run directory, got 5"),
     ],
 )
 def test_bad_configs_fail_fast_naming_the_key(overrides, message, tmp_path):

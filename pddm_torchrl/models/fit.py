@@ -121,7 +121,8 @@ def fit(
         update_normalizers (bool): refresh the normalizer statistics from the training rows.
             Defaults to ``True``.
         generator (torch.Generator, optional): the source of the split and minibatch order.
-        progress (bool): show a tqdm progress bar. Defaults to ``True``.
+        progress (bool): show a tqdm progress bar of the epochs where stderr is a terminal
+            or in a notebook (none in a log file). Defaults to ``True``.
         compute_dtype (torch.dtype, optional): run the training steps' matrix products under
             ``torch.autocast`` in this dtype (``torch.bfloat16``: about 2x faster on CPUs with
             AMX); the weights, the optimizer state and the validation loss stay in float32.
@@ -175,7 +176,9 @@ def fit(
         batch_size=[epochs],
     )
     losses.set_non_tensor("dropped_rows", dropped_rows)
-    bar = tqdm(range(epochs), desc="fit", disable=not progress)
+    # disable=None: no bar where stderr is not a terminal (no redraws in a log file);
+    # leave=None: cleared when it ends under another bar (train.py's iterations).
+    bar = tqdm(range(epochs), desc="fit", disable=None if progress else True, leave=None)
     for epoch in bar:
         train_loss = train_epoch(model, optimizer, train, batch_size, generator, compute_dtype)
         if not _all_finite([train_loss, *model.parameters()]):
@@ -185,7 +188,7 @@ def fit(
             )
         losses["train_loss"][epoch] = train_loss
         losses["validation_loss"][epoch] = evaluate(model, validation, batch_size)
-        if progress:
+        if not bar.disable:
             bar.set_postfix(
                 train=f"{losses['train_loss'][epoch].mean():.4g}",
                 validation=f"{losses['validation_loss'][epoch].mean():.4g}",
