@@ -5,10 +5,8 @@ carry it (the driver, Ray's GCS and raylet, the workers) are looked up in /proc,
 sees only its own cluster's leftovers.
 """
 
-import csv
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -17,13 +15,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from recipe_runs import ROOT, read_metrics, train, train_then_sigkill
 
 from pddm_torchrl.checkpoint import find_checkpoint
 
 pytest.importorskip("ray")
 pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
 
-ROOT = Path(__file__).resolve().parents[1]
 RAY = ["collector=ray", "collector.num_cpus=2"]  # a local cluster, 2 CPUs, 2 workers
 MARKER = "PDDM_RAY_TEST"
 
@@ -106,24 +104,6 @@ def assert_no_ray_left(env: dict, timeout: float = 20.0, allowed: tuple[str, ...
     assert not left, f"processes left behind: {left}"
 
 
-def train(*overrides, env):
-    """Run recipes/train.py to its end; a failure shows the end of its stderr."""
-    result = subprocess.run(
-        [sys.executable, "recipes/train.py", *overrides],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-
-
-def read_metrics(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv") as file:
-        return list(csv.DictReader(file))
-
-
 def test_after_a_fit_every_worker_plans_with_the_drivers_weights_and_normalizers():
     env = marked_env()
     result = subprocess.run(
@@ -155,24 +135,7 @@ def test_after_a_fit_every_worker_plans_with_the_drivers_weights_and_normalizers
 def test_a_killed_ray_run_resumes_its_iterations_and_buffer_and_leaves_no_workers(tmp_path):
     env = marked_env()
     overrides = ["+task=valve", "profile=tiny", *RAY, f"runs_root={tmp_path}"]
-    process = subprocess.Popen(
-        [sys.executable, "recipes/train.py", *overrides, "iterations=50"],
-        cwd=ROOT,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 300
-    run_dir = None
-    while time.monotonic() < deadline and process.poll() is None:
-        runs = list((tmp_path / "valve").glob("*/metrics.csv"))
-        if runs and len(read_metrics(runs[0].parent)) >= 2:
-            run_dir = runs[0].parent
-            break
-        time.sleep(0.2)
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    assert run_dir is not None, "the run wrote no metrics in time"
+    run_dir = train_then_sigkill(*overrides, runs=tmp_path / "valve", iterations=2, env=env)
     # The cluster and its workers share the driver's fate; Ray's two node agents see their
     # raylet die but leave only after aiohttp's 60 s graceful shutdown.
     assert_no_ray_left(env, allowed=("ray::DashboardAgent", "ray::RuntimeEnvAgent"))

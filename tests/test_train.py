@@ -1,42 +1,23 @@
 """End-to-end runs of recipes/train.py and recipes/evaluate.py in tiny configurations."""
 
-import csv
 import fcntl
 import os
 import pty
 import re
-import signal
 import struct
 import subprocess
 import sys
 import termios
-import time
 from pathlib import Path
 
 import pytest
 import torch
 from omegaconf import OmegaConf
+from recipe_runs import ROOT, read_metrics, train, train_then_sigkill
 
 from pddm_torchrl.checkpoint import find_checkpoint
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY_TASKS = ["valve", "cube", "cube8", "handwriting", "handwriting_arbitrary", "baoding"]
-
-
-def train(*overrides, check=True, timeout=600):
-    return subprocess.run(
-        [sys.executable, "recipes/train.py", *overrides],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=check,
-        timeout=timeout,
-    )
-
-
-def read_metrics(run_dir: Path) -> list[dict]:
-    with open(run_dir / "metrics.csv") as file:
-        return list(csv.DictReader(file))
 
 
 def only_run(root: Path, task: str) -> Path:
@@ -113,23 +94,7 @@ def test_multi_sync_collector_run(tmp_path):
 
 def test_resume_after_sigkill_continues_from_the_last_checkpoint(tmp_path):
     overrides = ["+task=valve", "profile=tiny", f"runs_root={tmp_path}", "task.rollout_length=8"]
-    process = subprocess.Popen(
-        [sys.executable, "recipes/train.py", *overrides, "iterations=50"],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 300
-    run_dir = None
-    while time.monotonic() < deadline:
-        runs = list((tmp_path / "valve").glob("*/metrics.csv"))
-        if runs and len(read_metrics(runs[0].parent)) >= 3:
-            run_dir = runs[0].parent
-            break
-        time.sleep(0.2)
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    assert run_dir is not None, "the run wrote no metrics in time"
+    run_dir = train_then_sigkill(*overrides, runs=tmp_path / "valve", iterations=3)
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=False)
     done = state["iteration"]
     assert 2 <= done < 50
