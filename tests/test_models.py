@@ -571,7 +571,7 @@ def test_diverging_fit_raises_naming_the_epoch(corrupt, epoch):
     [
         ({"epochs": 0}, "epochs"),
         ({"epochs": 1, "batch_size": 0}, "batch_size"),
-        ({"epochs": 1, "validation_fraction": 1.0}, r"\[0, 1\)"),
+        ({"epochs": 1, "validation_fraction": 1.0}, r"\[0.0, 1.0\)"),
     ],
 )
 def test_fit_rejects_bad_arguments(kwargs, match):

@@ -13,6 +13,7 @@ from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from pddm_torchrl.models.ensemble import EnsembleDynamics
+from pddm_torchrl.validation import check_in_interval, check_positive_int
 
 # fit warns about dropped transitions once a process, at the first drop
 _warned_non_finite = False
@@ -152,7 +153,9 @@ def fit(
         >>> losses["dropped_rows"]
         0
     """
-    _check_fit_arguments(epochs, batch_size, validation_fraction)
+    check_positive_int("epochs", epochs)
+    check_positive_int("batch_size", batch_size)
+    check_in_interval("validation_fraction", validation_fraction, 0.0, 1.0, open_high=True)
     keys = (*model.in_keys, *model.out_keys)
     device = next(model.parameters()).device
     rows, dropped_rows = _finite_rows(_transitions(data, keys).to(device))
@@ -305,12 +308,3 @@ def _split(
     num_validation = min(int(round(validation_fraction * rows.shape[0])), rows.shape[0] - 1)
     order = torch.randperm(rows.shape[0], generator=generator).to(rows.device)
     return rows[order[num_validation:]], rows[order[:num_validation]]
-
-
-def _check_fit_arguments(epochs: int, batch_size: int, validation_fraction: float) -> None:
-    if epochs <= 0:
-        raise ValueError(f"epochs must be a positive integer, got {epochs}.")
-    if batch_size <= 0:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size}.")
-    if not 0.0 <= validation_fraction < 1.0:
-        raise ValueError(f"validation_fraction must lie in [0, 1), got {validation_fraction}.")
