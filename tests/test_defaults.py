@@ -12,6 +12,7 @@ import time
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from pddm_torchrl.config import CONF_DIR, apply_profile, cpu_has_amx, known_tasks, validate
 from pddm_torchrl.loop import make_agent, make_batched_env, make_random_collector
@@ -69,6 +70,23 @@ def test_make_run_trains_the_demo_profile_in_the_precision_of_the_cpu():
     assert cfg.final_video and cfg.planner.gamma == 5 and cfg.model.warm_start
     dtype = "bfloat16" if cpu_has_amx() else None
     assert cfg.planner.model_dtype == dtype and cfg.model.fit_dtype == dtype
+
+
+@pytest.mark.parametrize(
+    "profile", sorted(path.stem for path in (CONF_DIR / "profile").glob("*.yaml"))
+)
+def test_every_profile_key_names_a_key_of_the_config(profile):
+    # apply_profile skips keys the composed config lacks (model.hidden_sizes under
+    # model=simulator): with the default groups, a key that is absent is a typo.
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = compose("config", ["+task=valve", f"profile={profile}"])
+    missing = object()
+    absent = [
+        key
+        for key in cfg.profile.overrides
+        if OmegaConf.select(cfg, key, default=missing, throw_on_missing=False) is missing
+    ]
+    assert not absent, f"profile {profile} sets keys the config does not have: {absent}"
 
 
 def readme_training_commands() -> list[list[str]]:
