@@ -138,6 +138,9 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=100_000)
     parser.add_argument("--repeats", type=int, default=2, help="epochs timed per variant")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--fp32", action="store_true", help="float32 only (CPUs without AMX emulate bf16)"
+    )
     add_system_malloc_flag(parser)
     args = parser.parse_args()
     apply_allocator(args)
@@ -153,23 +156,28 @@ def main() -> None:
 
     # Forward: every variant interleaved with the fp32 / bf16 GEMMs it is compared to.
     functions, flops = {}, {}
-    for dtype in (torch.float32, torch.bfloat16):
+    dtypes = (torch.float32,) if args.fp32 else (torch.float32, torch.bfloat16)
+    for dtype in dtypes:
         functions[f"gemm {dtype}"], flops[f"gemm {dtype}"] = gemm(dtype)
     for size, model in models.items():
         for name, function in forward_variants(model, candidates).items():
+            if name == "bf16" and args.fp32:
+                continue
             functions[f"{name} E={size}"] = function
             flops[f"{name} E={size}"] = HORIZON * size * candidates * row_flops
     with torch.no_grad():
         seconds = interleaved_best(functions, rounds=10 if args.quick else 50)
     speed = {name: flops[name] / seconds[name] / 1e9 for name in functions}
-    peak32, peak16 = speed["gemm torch.float32"], speed["gemm torch.bfloat16"]
+    nan = float("nan")  # the bf16 cases of an --fp32 run
+    peak32, peak16 = speed["gemm torch.float32"], speed.get("gemm torch.bfloat16", nan)
 
     # Fit: one epoch a variant, interleaved, with the fp32 GEMM timed in the same rounds.
     epochs = {"gemm": gemm(torch.float32)[0]}
     for size, model in models.items():
         epochs[f"ensemble E={size}"] = ensemble_epoch(model, rows, 500)
         epochs[f"loop E={size}"] = looped_epoch(model, rows, 500)
-        epochs[f"bf16 E={size}"] = ensemble_epoch(model, rows, 500, torch.bfloat16)
+        if not args.fp32:
+            epochs[f"bf16 E={size}"] = ensemble_epoch(model, rows, 500, torch.bfloat16)
     epoch_seconds = interleaved_best(epochs, args.repeats)
     fit_peak = flops["gemm torch.float32"] / epoch_seconds["gemm"] / 1e9
 
@@ -188,7 +196,9 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|")
     for size in sizes:
-        ensemble, loop, bf16 = (speed[f"{name} E={size}"] for name in ("ensemble", "loop", "bf16"))
+        ensemble, loop, bf16 = (
+            speed.get(f"{name} E={size}", nan) for name in ("ensemble", "loop", "bf16")
+        )
         print(
             f"| {size} | {ensemble:.0f} | {ensemble / peak32:.0%} | {loop:.0f} | "
             f"{ensemble / loop:.2f} | {bf16:.0f} | {bf16 / peak16:.0%} |"
@@ -205,7 +215,7 @@ def main() -> None:
     single = epoch_seconds["ensemble E=1"]
     for size in sizes:
         ensemble, loop, bf16 = (
-            epoch_seconds[f"{name} E={size}"] for name in ("ensemble", "loop", "bf16")
+            epoch_seconds.get(f"{name} E={size}", nan) for name in ("ensemble", "loop", "bf16")
         )
         efficiency = 3 * size * args.rows * row_flops / ensemble / 1e9 / fit_peak
         print(

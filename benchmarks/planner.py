@@ -165,6 +165,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="baoding, 1 env only")
     parser.add_argument("--repeats", type=int, default=3, help="calls per case and round")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
+    parser.add_argument(
+        "--fp32", action="store_true", help="float32 only (CPUs without AMX emulate bf16)"
+    )
     add_system_malloc_flag(parser)
     args = parser.parse_args()
     apply_allocator(args)
@@ -176,8 +179,9 @@ def main() -> None:
     torch._dynamo.config.recompile_limit = 64
     tasks = ["baoding"] if args.quick else list(TASKS)
     batches = {1: list(PLANNERS)} if args.quick else {1: list(PLANNERS), 20: ["mppi"]}
+    dtypes = {"fp32": None} if args.fp32 else DTYPES
     cases, rows = {}, []
-    for name, dtype in DTYPES.items():
+    for name, dtype in dtypes.items():
         cases["peak", name], peak_flops = gemm(dtype or torch.float32)
     for task_name in tasks:
         task = TASKS[task_name]
@@ -189,12 +193,12 @@ def main() -> None:
                 cases["torchrl", task_name, batch, iterations] = torchrl_step(
                     model, task, batch, iterations
                 )
-                for dtype_name, model_dtype in DTYPES.items():
+                for dtype_name, model_dtype in dtypes.items():
                     cases["loop", task_name, batch, iterations, dtype_name] = bare_loop(
                         model, task, batch, iterations, model_dtype
                     )
             for name in names:
-                for dtype_name, model_dtype in DTYPES.items():
+                for dtype_name, model_dtype in dtypes.items():
                     for mode in ("eager", "compiled"):
                         planner = make_planner(name, task, model, model_dtype, mode == "compiled")
                         key = (task_name, batch, name, dtype_name, mode)
@@ -203,11 +207,9 @@ def main() -> None:
     for case in cases.values():
         case()  # warm-up, which also compiles the compiled planners before the timed rounds
     best = interleaved_best(cases, args.rounds, calls=args.repeats)
-    peak = {name: peak_flops / best["peak", name] for name in DTYPES}
-    print(
-        f"GEMM peak ({PEAK_SIZE}^3, 2 threads, best of the rounds): fp32 "
-        f"{peak['fp32'] / 1e9:.0f} GFLOP/s, bf16 {peak['bf16'] / 1e9:.0f} GFLOP/s"
-    )
+    peak = {name: peak_flops / best["peak", name] for name in dtypes}
+    peaks = ", ".join(f"{name} {flops / 1e9:.0f} GFLOP/s" for name, flops in peak.items())
+    print(f"GEMM peak ({PEAK_SIZE}^3, 2 threads, best of the rounds): {peaks}")
     print(
         "| task | envs | planner | dtype | mode | ms/step | x peak | x fp32 peak | x loop "
         "| x torchrl |"
