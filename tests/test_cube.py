@@ -37,15 +37,10 @@ def cube_observation(rpy=(0.0, 0.0, 0.0), goal=(0.0, 0.0, 0.0), height=REST_HEIG
 
 
 def test_layout_fields_and_dimension():
-    assert CUBE_LAYOUT.fields == (
-        ("hand_qpos", 24),
-        ("cube_position", 3),
-        ("cube_rpy", 3),
-        ("cube_quaternion", 4),
-        ("cube_linear_velocity", 3),
-        ("cube_angular_velocity", 3),
-        ("goal_rpy", 3),
-    )
+    # docs/tasks.md's cube table, in order: name and size of each slice
+    documented = "hand_qpos 24 cube_position 3 cube_rpy 3 cube_quaternion 4 "
+    documented += "cube_linear_velocity 3 cube_angular_velocity 3 goal_rpy 3"
+    assert " ".join(f"{name} {size}" for name, size in CUBE_LAYOUT.fields) == documented
     assert CUBE_LAYOUT.dim == 43
 
 
