@@ -1,4 +1,4 @@
-"""Scripted rollout of every task, each written to an mp4: the README's main command for now.
+"""Scripted rollout of every task, each written to an mp4 (``make demo``): a look at the scenes.
 
 Each task runs one short episode with smooth random actions (a sum of slow sines per
 actuator) and is rendered from camera 0; the videos land in ``--out`` (``videos/``).
