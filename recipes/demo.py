@@ -1,7 +1,10 @@
 """Scripted rollout of every task, each written to an mp4 (``make demo``): a look at the scenes.
 
-Each task runs one short episode with smooth random actions (a sum of slow sines per
-actuator) and is rendered from camera 0; the videos land in ``--out`` (``videos/``).
+Each task runs one short episode with smooth random actions (a slow sine per actuator) around
+its zero-action pose and is rendered from camera 0; the videos land in ``--out``
+(``videos/``). The D'Claw's actions swing over +-0.6; the hand's over +-0.15, small enough
+that the cube, the pencil and the balls stay in the hand for the default 40 steps (at +-0.6
+the balls fell after 9 steps).
 
 Usage::
 
@@ -18,14 +21,18 @@ import torch
 from pddm_torchrl.envs import TASKS, control_timestep, make_env
 from pddm_torchrl.video import write_mp4
 
+#: Half-width of each task's scripted actions (normalized units).
+AMPLITUDE = {"valve": 0.6, "cube": 0.15, "handwriting": 0.15, "baoding": 0.15}
 
-def smooth_actions(steps: int, action_dim: int, seed: int) -> torch.Tensor:
-    """Slow sinusoids in ``[-0.6, 0.6]``, a random frequency and phase per actuator."""
+
+def smooth_actions(steps: int, action_dim: int, seed: int, amplitude: float) -> torch.Tensor:
+    """Slow sinusoids in ``[-amplitude, amplitude]``, a random frequency and phase per
+    actuator: ``[steps, action_dim]``."""
     generator = torch.Generator().manual_seed(seed)
     frequency = 0.05 + 0.1 * torch.rand(action_dim, generator=generator)
     phase = 2 * math.pi * torch.rand(action_dim, generator=generator)
     time = torch.arange(steps, dtype=torch.float32).unsqueeze(-1)
-    return 0.6 * torch.sin(2 * math.pi * frequency * time + phase)
+    return amplitude * torch.sin(2 * math.pi * frequency * time + phase)
 
 
 def replay(actions: torch.Tensor):
@@ -45,7 +52,8 @@ def main() -> None:
     args = parser.parse_args()
     for task in args.tasks:
         env = make_env(task, seed=0, from_pixels=True, render_kwargs={"height": 240, "width": 320})
-        actions = smooth_actions(args.steps, env.action_spec.shape[-1], seed=0)
+        action_dim = env.action_spec.shape[-1]
+        actions = smooth_actions(args.steps, action_dim, seed=0, amplitude=AMPLITUDE[task])
 
         rollout = env.rollout(args.steps, replay(actions))
         frames = torch.cat([rollout["pixels"][:1], rollout["next", "pixels"]])
