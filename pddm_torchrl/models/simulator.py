@@ -48,7 +48,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, Transform
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
-from pddm_torchrl.envs import task_module
+from pddm_torchrl.envs import dm_control_env, task_module
 from pddm_torchrl.tasks.base import PDDMTask
 from pddm_torchrl.validation import check_positive_int
 
@@ -132,13 +132,15 @@ class PhysicsState(Transform):
 
     def _environment(self):
         base = None if self.parent is None else self.parent.base_env
-        if not isinstance(base, DMControlWrapper) or not isinstance(base._env.task, PDDMTask):
+        if not isinstance(base, DMControlWrapper) or not isinstance(
+            dm_control_env(self.parent).task, PDDMTask
+        ):
             raise TypeError(
                 "PhysicsState must be appended to a single env of make_env (a DMControlWrapper "
                 f"of a PDDM task), got a parent over {type(base).__name__}; in a batched env, "
                 "append it to each sub-env (with_physics_state)."
             )
-        return base._env
+        return dm_control_env(self.parent)
 
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = torch.as_tensor(physics_state(self._environment()), device=tensordict.device)
