@@ -35,7 +35,12 @@ from pddm_torchrl.rewards import TaskReward
 
 
 def say(line: str) -> None:
-    """Print ``line`` above the progress bars, at once (a log file gets it when it happens)."""
+    """Print ``line`` above the progress bars, at once (a log file gets it when it happens).
+
+    Examples:
+        >>> say("[valve] iteration 1/15: success 0.00")
+        [valve] iteration 1/15: success 0.00
+    """
     tqdm.write(line)
     sys.stdout.flush()
 
