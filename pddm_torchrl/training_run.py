@@ -125,6 +125,7 @@ class TrainingRun:
         self.resuming = resuming
         self.state = {"iteration": 0, "metrics": [], "wall_clock": 0.0, "optimizer": None}
         self._lock = self._logger = self._bar = None
+        self._model = self._dataset = self._optimizer = None
         self._iteration_start = 0.0
         self._started = time.perf_counter()
 
@@ -159,9 +160,16 @@ class TrainingRun:
         configuration.validate(saved)
         return cls(run_dir, saved, resuming=True)
 
-    def open(self) -> None:
+    def open(
+        self,
+        model: torch.nn.Module,
+        dataset: ReplayBuffer,
+        optimizer: torch.optim.Optimizer | None = None,
+    ) -> None:
         """Create the directory, take its lock (held until the process ends), start the
-        logger and save the resolved ``config.yaml``."""
+        logger and save the resolved ``config.yaml``; every checkpoint of the run saves
+        ``model``, ``dataset`` and ``optimizer``'s state (none without an optimizer)."""
+        self._model, self._dataset, self._optimizer = model, dataset, optimizer
         cfg = self.config
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._lock = lock_run(self.run_dir)
@@ -176,31 +184,26 @@ class TrainingRun:
         )
         OmegaConf.save(cfg, self.run_dir / "config.yaml", resolve=True)
 
-    def restore(
-        self,
-        model: torch.nn.Module,
-        dataset: ReplayBuffer,
-        optimizer: torch.optim.Optimizer | None = None,
-    ) -> None:
-        """Load the last checkpoint into ``model``, ``dataset`` and ``optimizer``."""
-        self.state = load_checkpoint(self.run_dir, model=model, buffer=dataset)
-        if optimizer is not None:
-            optimizer.load_state_dict(self.state["optimizer"])
+    def restore(self) -> None:
+        """Load the last checkpoint into the model, dataset and optimizer of :meth:`open`."""
+        self.state = load_checkpoint(self.run_dir, model=self._model, buffer=self._dataset)
+        if self._optimizer is not None:
+            self._optimizer.load_state_dict(self.state["optimizer"])
         say(
             f"[{self.config.task.name}] resuming {self.run_dir} after iteration "
             f"{self.state['iteration']} of {self.config.iterations}"
         )
 
-    def checkpoint(
-        self,
-        model: torch.nn.Module,
-        dataset: ReplayBuffer,
-        optimizer: torch.optim.Optimizer | None = None,
-    ) -> None:
+    def checkpoint(self) -> None:
         """Write a checkpoint of the run as it stands (``pddm_torchrl/checkpoint.py``)."""
+        optimizer = self._optimizer
         self.state["optimizer"] = None if optimizer is None else optimizer.state_dict()
         save_checkpoint(
-            self.run_dir, model=model, buffer=dataset, state=self.state, config=self.config
+            self.run_dir,
+            model=self._model,
+            buffer=self._dataset,
+            state=self.state,
+            config=self.config,
         )
 
     def iterations(self) -> Iterator[int]:
@@ -220,25 +223,19 @@ class TrainingRun:
         finally:
             self._bar.close()
 
-    def record(
-        self,
-        metrics: dict[str, float],
-        model: torch.nn.Module,
-        dataset: ReplayBuffer,
-        optimizer: torch.optim.Optimizer | None = None,
-    ) -> None:
+    def record(self, metrics: dict[str, float]) -> None:
         """End the current iteration: log ``metrics`` (with the iteration, the size of D and
         the wall clock), checkpoint, rewrite ``metrics.csv`` and print the iteration's line."""
         iteration = self.state["iteration"] + 1
         seconds = time.perf_counter() - self._iteration_start
         self.state["wall_clock"] += seconds
-        metrics = {"iteration": iteration, "env_steps": len(dataset), **metrics}
+        metrics = {"iteration": iteration, "env_steps": len(self._dataset), **metrics}
         metrics["wall_clock"] = self.state["wall_clock"]
         for key, value in metrics.items():
             self._logger.log_scalar(key, value, step=metrics["env_steps"])
         self.state["metrics"].append(metrics)
         self.state["iteration"] = iteration
-        self.checkpoint(model, dataset, optimizer)
+        self.checkpoint()
         # After the checkpoint: metrics.csv never lists an iteration a resume would redo.
         write_metrics_csv(self.run_dir / "metrics.csv", self.state["metrics"])
         self._bar.update()
@@ -251,16 +248,13 @@ class TrainingRun:
             f"{duration(self.state['wall_clock'])}" + (f", ~{duration(left)} left" if left else "")
         )
 
-    def report(self, task: str, files: dict[str, pathlib.Path] | None = None) -> dict:
+    def report(self, task: str, files: dict[str, pathlib.Path] | None = None) -> None:
         """Draw ``learning_curve.png`` (as ``recipes/plot.py`` does) and print the summary:
         success, env steps, wall clock, the ``files`` written and the next commands.
 
         Args:
             task (str): the task config the run was started with (``+task=<task>``).
             files (dict, optional): more files the run wrote, label to path.
-
-        Returns:
-            dict: every file listed, label to path.
         """
         files = dict(files or {})
         if self.state["metrics"]:
@@ -277,22 +271,14 @@ class TrainingRun:
             files=files,
         )
         say(summary)
-        return files
 
-    def record_seed_data(
-        self,
-        seed_data: TensorDictBase,
-        reward: TaskReward,
-        model: torch.nn.Module,
-        dataset: ReplayBuffer,
-        optimizer: torch.optim.Optimizer | None = None,
-    ) -> None:
-        """Keep the seed data's metrics (``dataset`` holds the seed data), checkpoint the run
+    def record_seed_data(self, seed_data: TensorDictBase, reward: TaskReward) -> None:
+        """Keep the seed data's metrics (the dataset holds the seed data), checkpoint the run
         before its first iteration and print the seed data's line."""
         self.state["seed_data"] = episode_metrics(seed_data, reward)
-        self.checkpoint(model, dataset, optimizer)
+        self.checkpoint()
         say(
-            f"[{self.config.task.name}] seed data: {len(dataset)} random-walk steps, mean "
+            f"[{self.config.task.name}] seed data: {len(self._dataset)} random-walk steps, mean "
             f"episode length {self.state['seed_data']['episode_length']:.1f} of "
             f"{self.config.random_rollout_length}"
         )

@@ -72,8 +72,9 @@ def main(cfg: DictConfig) -> None:
             hydra_dir.rmdir()
     if cfg.retain_freed_memory:
         retain_freed_memory()
-    optimizer = make_optimizer(model, cfg.model.lr) if learned else None
+    optimizer = None
     if learned:  # line 12, "train the models for E epochs each", with the config's settings
+        optimizer = make_optimizer(model, cfg.model.lr)
         train_models = functools.partial(
             fit,
             model,
@@ -88,9 +89,9 @@ def main(cfg: DictConfig) -> None:
     # line 2: initialize an empty dataset D.
     dataset = make_buffer(capacity=cfg.buffer_size)
 
-    run.open()
+    run.open(model, dataset, optimizer)
     if run.resuming:
-        run.restore(model, dataset, optimizer)
+        run.restore()
     elif learned:  # (a perfect model, the simulator, needs no data)
         # Not in Algorithm 1: the original code starts D with random-walk rollouts (its
         # numbers of rollouts and steps, per task), which the first training (line 12) uses.
@@ -99,7 +100,7 @@ def main(cfg: DictConfig) -> None:
         seed_data = next(iter(seed_collector))
         seed_collector.shutdown()
         dataset.extend(seed_data.reshape(-1))
-        run.record_seed_data(seed_data, reward, model, dataset, optimizer)
+        run.record_seed_data(seed_data, reward)
 
     R = cfg.task.rollouts_per_iteration
     env_fn = functools.partial(
@@ -162,7 +163,7 @@ def main(cfg: DictConfig) -> None:
             evaluation=evaluation,
             **timings,
         )
-        run.record(metrics, model, dataset, optimizer)
+        run.record(metrics)
     for each in collectors:
         each.shutdown()
 

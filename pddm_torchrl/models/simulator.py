@@ -132,15 +132,14 @@ class PhysicsState(Transform):
 
     def _environment(self):
         base = None if self.parent is None else self.parent.base_env
-        if not isinstance(base, DMControlWrapper) or not isinstance(
-            dm_control_env(self.parent).task, PDDMTask
-        ):
+        environment = dm_control_env(self.parent) if isinstance(base, DMControlWrapper) else None
+        if environment is None or not isinstance(environment.task, PDDMTask):
             raise TypeError(
                 "PhysicsState must be appended to a single env of make_env (a DMControlWrapper "
                 f"of a PDDM task), got a parent over {type(base).__name__}; in a batched env, "
                 "append it to each sub-env (with_physics_state)."
             )
-        return dm_control_env(self.parent)
+        return environment
 
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = torch.as_tensor(physics_state(self._environment()), device=tensordict.device)
