@@ -6,7 +6,9 @@ the learned ensemble (every member) and through
 :class:`~pddm_torchrl.models.SimulatorDynamics` (the ground truth); :func:`block_errors`
 reduces the two predictions to one error and one ensemble disagreement per observation block
 (the fields of the task's :class:`~pddm_torchrl.observation.ObservationLayout`) and horizon
-step. :func:`recorded_weights` exposes the weights MPPI computed for its candidates.
+step, and :func:`first_drop_step` says at which horizon step each prediction first drops
+the object (the task reward's termination). :func:`recorded_weights` exposes the weights MPPI
+computed for its candidates.
 """
 
 from __future__ import annotations
@@ -121,6 +123,27 @@ def block_errors(
     squared_error = (predicted.mean(-2) - target).square()
     spread = predicted.std(-2, correction=0)
     return block_mean(squared_error).sqrt(), block_mean(spread)
+
+
+def first_drop_step(terminated: torch.Tensor) -> torch.Tensor:
+    """The first horizon step ``1..H`` at which a rolled-out plan terminates (drops the
+    object), ``0`` where it never does.
+
+    Args:
+        terminated (Tensor): bool, ``[H, *S]``: the task reward's termination of each
+            predicted state (e.g. ``[H, E]`` for the ``E`` members of an ensemble).
+
+    Returns:
+        Tensor: int64, ``[*S]``.
+
+    Examples:
+        >>> import torch
+        >>> terminated = torch.tensor([[False, False], [True, False], [True, False]])  # [H=3, 2]
+        >>> first_drop_step(terminated)
+        tensor([2, 0])
+    """
+    first = terminated.int().argmax(0) + 1  # argmax returns the first of equal maxima
+    return torch.where(terminated.any(0), first, 0)
 
 
 def effective_sample_size(weights: torch.Tensor) -> torch.Tensor:

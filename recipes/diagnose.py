@@ -21,10 +21,17 @@ Writes into ``<run_dir>/diagnostics/``, under ``<task>_<planner changes>_T<lengt
   ``1..H``, each the mean over all control steps of all episodes;
 - ``..._ess.csv``: ``episode, step, ess`` (and ``num_samples``), one row per control step
   (MPPI only);
+- ``..._drops.csv``: ``episode, step, true_drop_step, members_predicting_drop,
+  first_predicted_drop_step``, one row per control step: the horizon step (``1..H``, ``0``
+  for none) at which the simulator's rollout of the executed plan drops the object, how many
+  members' rollouts of it drop the object within ``H`` steps, and the first step at which one
+  does (the task reward's termination; :func:`~pddm_torchrl.diagnostics.first_drop_step});
 - ``....png``: error and disagreement against the horizon step (log scale, one line per
   block) and the ESS over each episode.
 
-and prints the error of each block at horizon steps 1 and H.
+and prints the error of each block at horizon steps 1 and H, the ESS, and how many of the plans
+that the simulator drops within H steps the ensemble saw dropping (a drop the ensemble did
+not see is the model's error; one it saw is the planner's choice).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from pddm_torchrl.checkpoint import find_checkpoint, load_weights
 from pddm_torchrl.diagnostics import (
     block_errors,
     effective_sample_size,
+    first_drop_step,
     open_loop,
     recorded_weights,
     simulator_step,
@@ -103,7 +111,7 @@ def main(cfg: DictConfig) -> None:
     length = cfg.episode_length or run.task.rollout_length
     mppi = isinstance(planner, FilteredMPPIPlanner)
 
-    errors, spreads, ess = [], [], []
+    errors, spreads, ess, drops = [], [], [], []
     torch.manual_seed(cfg.seed)
     env = with_physics_state(
         make_env(task, seed=cfg.seed, max_episode_steps=length, **options).append_transform(
@@ -122,11 +130,23 @@ def main(cfg: DictConfig) -> None:
             error, spread = block_errors(layout, predicted, target)
             errors.append(error)
             spreads.append(spread)
+            _, true_drop = reward.compute(target, plan)  # [H]
+            _, predicted_drop = reward.compute(predicted, plan.unsqueeze(-2))  # [H, E]
+            member_steps = first_drop_step(predicted_drop)  # [E]
+            dropping = member_steps[member_steps > 0]
+            drops[-1].append(
+                (
+                    int(first_drop_step(true_drop)),
+                    len(dropping),
+                    int(dropping.min()) if len(dropping) else 0,
+                )
+            )
             if mppi:
                 ess[-1].append(float(effective_sample_size(weights.pop())))
             return tensordict
 
         for _ in range(cfg.episodes):
+            drops.append([])
             if mppi:
                 ess.append([])
             env.rollout(length, diagnosed_planner, break_when_any_done=True, trust_policy=True)
@@ -153,6 +173,19 @@ def main(cfg: DictConfig) -> None:
                 writer.writerows(
                     [episode, step, value, planner.num_samples] for step, value in enumerate(values)
                 )
+    with open(out_dir / f"{name}_drops.csv", "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(
+            [
+                "episode",
+                "step",
+                "true_drop_step",
+                "members_predicting_drop",
+                "first_predicted_drop_step",
+            ]
+        )
+        for episode, values in enumerate(drops):
+            writer.writerows([episode, step, *value] for step, value in enumerate(values))
     plot(out_dir / f"{name}.png", layout.names, error, disagreement, ess, planner.num_samples)
 
     horizon = error.shape[0]
@@ -167,6 +200,15 @@ def main(cfg: DictConfig) -> None:
         steps = [value for values in ess for value in values]
         mean, least = sum(steps) / len(steps), min(steps)
         print(f"MPPI ESS: mean {mean:.1f}, min {least:.1f} of N={planner.num_samples}")
+    steps = [value for values in drops for value in values]
+    true = [members for true_step, members, _ in steps if true_step]
+    false_alarms = sum(1 for true_step, members, _ in steps if members and not true_step)
+    print(
+        f"Drops within H of the executed plan: the simulator drops {len(true)} of {len(steps)}; "
+        f"the ensemble saw {sum(1 for members in true if members)} of them (any member), "
+        f"{sum(1 for members in true if 2 * members > model.ensemble_size)} (a majority); "
+        f"it predicted a drop the simulator did not make on {false_alarms} steps"
+    )
     print(f"written to {out_dir}/{name}_*")
 
 

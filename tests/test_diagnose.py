@@ -11,7 +11,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from pddm_torchrl.diagnostics import block_errors, open_loop, simulator_step
+from pddm_torchrl.diagnostics import block_errors, first_drop_step, open_loop, simulator_step
 from pddm_torchrl.envs import make_env, make_reward
 from pddm_torchrl.models import SimulatorDynamics, with_physics_state
 
@@ -65,6 +65,12 @@ def test_diagnose_writes_errors_per_block_and_horizon_step(diagnosed_run):
     assert [int(row["step"]) for row in ess] == list(range(EPISODE_LENGTH))
     assert all(1 - 1e-4 <= float(row["ess"]) <= planner.num_samples + 1e-3 for row in ess)
     assert all(block in stdout for block in blocks) and "MPPI ESS" in stdout
+    drops = read_csv(out_dir / f"{name}_drops.csv")
+    assert [int(row["step"]) for row in drops] == list(range(EPISODE_LENGTH))
+    ensemble_size = OmegaConf.load(run_dir / "checkpoint" / "config.yaml").model.ensemble_size
+    assert all(0 <= int(row["members_predicting_drop"]) <= ensemble_size for row in drops)
+    assert all(int(row["true_drop_step"]) == 0 for row in drops)  # the valve cannot drop
+    assert "the simulator drops 0 of 3" in stdout
 
 
 def test_diagnose_of_a_missing_run_fails_before_writing(tmp_path):
@@ -96,3 +102,27 @@ def test_the_simulator_predicts_itself_with_no_error():
         assert torch.allclose(error[:, layout.names.index("valve_angle")], torch.tensor(0.5))
         assert float(error.sum()) == pytest.approx(0.5 * len(plan))
         data = env.step(data.set("action", action))["next"]
+
+
+def test_first_drop_step_of_a_dropping_plan_matches_the_env():
+    """Wrist down and fingers open drop the cube: the open-loop rollout of the plan through the
+    simulator drops it at the step where the env, stepped with the same plan, terminates."""
+    env = with_physics_state(make_env("cube", seed=0))
+    reward = make_reward("cube")
+    simulator = functools.partial(simulator_step, SimulatorDynamics("cube"))
+    plan = torch.zeros(7, 24)
+    plan[:, 1] = -1.0  # WRJ0: the wrist flexes down
+    plan[:, 2:] = -1.0  # the fingers and the thumb open
+    data = env.reset()
+    start = data.select("observation", "_physics_state")
+    _, terminated = reward.compute(open_loop(simulator, start, plan)["observation"], plan)
+    predicted = first_drop_step(terminated)
+    assert 1 <= int(predicted) <= len(plan)
+    terminated_at = 0
+    for step, action in enumerate(plan, start=1):
+        data = env.step(data.set("action", action))
+        if data["next", "terminated"].item():
+            terminated_at = step
+            break
+        data = data["next"]
+    assert terminated_at == int(predicted)
