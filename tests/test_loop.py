@@ -51,7 +51,9 @@ def test_every_paper_task_has_a_config():
     )
 
 
-@pytest.mark.parametrize(("task", "noise_std"), [("valve", 0.3), ("baoding", 0.3), ("cube", 0.9)])
+@pytest.mark.parametrize(
+    ("task", "noise_std"), [("valve", 0.3), ("baoding", 0.3), ("cube", 0.3), ("handwriting", 0.9)]
+)
 def test_mppi_noise_std_comes_from_the_task_or_the_default(task, noise_std):
     with initialize_config_dir(str(CONF_DIR), version_base=None):
         cfg = compose("config", [f"+task={task}"])

@@ -11,6 +11,10 @@ gamma: 50
 beta: 0.7
 ensemble_size: 3  # M
 epochs: 40  # E
+# Not in the paper (the original code used 0.9 everywhere): MPPI's noise std in normalized
+# action units. 0.3 dropped the cube less than 0.9 in every iteration of seed 0 (2 goals;
+# docs/results.md, "Cube learning").
+noise_std: 0.3
 num_envs: 6  # envs batched into one planner call (R must be a multiple)
 # Seed data, not in the paper: the original code's random rollouts, a random walk of the joint
 # targets (pddm_torchrl/policies.py): 100 train + 50 validation rollouts of 30 steps, steps of 0.05-0.15 held 2.
