@@ -200,13 +200,14 @@ def main(cfg: DictConfig) -> None:
         steps = [value for values in ess for value in values]
         mean, least = sum(steps) / len(steps), min(steps)
         print(f"MPPI ESS: mean {mean:.1f}, min {least:.1f} of N={planner.num_samples}")
-    steps = [value for values in drops for value in values]
-    true = [members for true_step, members, _ in steps if true_step]
-    false_alarms = sum(1 for true_step, members, _ in steps if members and not true_step)
+    plans = [row for rows in drops for row in rows]  # (true step, members dropping, first)
+    seen_by = [members for true_step, members, _ in plans if true_step]  # the simulator's drops
+    false_alarms = sum(1 for true_step, members, _ in plans if members and not true_step)
     print(
-        f"Drops within H of the executed plan: the simulator drops {len(true)} of {len(steps)}; "
-        f"the ensemble saw {sum(1 for members in true if members)} of them (any member), "
-        f"{sum(1 for members in true if 2 * members > model.ensemble_size)} (a majority); "
+        f"Drops within H of the executed plan: the simulator drops {len(seen_by)} of "
+        f"{len(plans)}; the ensemble saw {sum(1 for members in seen_by if members)} of them "
+        f"(any member), {sum(1 for members in seen_by if 2 * members > model.ensemble_size)} "
+        "(a majority); "
         f"it predicted a drop the simulator did not make on {false_alarms} steps"
     )
     print(f"written to {out_dir}/{name}_*")
