@@ -139,7 +139,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2, help="epochs timed per variant")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
-        "--fp32", action="store_true", help="float32 only (CPUs without AMX emulate bf16)"
+        "--fp32", action="store_true", help="float32 only (for CPUs that emulate bf16)"
     )
     add_system_malloc_flag(parser)
     args = parser.parse_args()

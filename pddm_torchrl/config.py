@@ -27,30 +27,40 @@ CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
 LOGGER_BACKENDS = ("csv", "wandb", "tensorboard")
 
 
-def cpu_has_amx(cpuinfo: str | pathlib.Path = "/proc/cpuinfo") -> bool:
-    """Whether the CPU has AMX bf16 tiles (the ``amx_bf16`` flag of Linux's ``cpuinfo``).
+def cpu_has_native_bf16(cpuinfo: str | pathlib.Path = "/proc/cpuinfo") -> bool:
+    """Whether the CPU computes bf16 dot products natively: Intel's AMX tiles (``amx_bf16``)
+    or the AVX-512 bf16 instructions (``avx512_bf16``: AMD Zen 4 and later, Intel Cooper Lake),
+    flags of Linux's ``cpuinfo``.
 
-    Where it has them, bf16 products are 2-4x faster than float32 (``docs/results.md``);
-    elsewhere bf16 is emulated and slower. ``False`` where ``cpuinfo`` cannot be read. The
-    config resolver ``${bf16_if_amx:}`` gives ``bfloat16`` on such a CPU, else ``null``
-    (float32), for ``planner.model_dtype`` and ``model.fit_dtype`` (``conf/profile/demo.yaml``).
+    Where it does, bf16 products are faster than float32 (``docs/results.md``, "bf16 on
+    AVX512-BF16": planning 2.0-2.6x and fitting 2.2x on a 2-core AMD EPYC; "Planners on the
+    Sapphire Rapids machine": 2-4x with AMX); elsewhere oneDNN emulates bf16 and it is slower.
+    ``False`` where ``cpuinfo`` cannot be read. The config resolver ``${bf16_if_native:}``
+    gives ``bfloat16`` on such a CPU, else ``null`` (float32), for ``planner.model_dtype`` and
+    ``model.fit_dtype`` (``conf/profile/demo.yaml``).
 
     Examples:
         >>> import pathlib, tempfile
         >>> info = pathlib.Path(tempfile.mkdtemp()) / "cpuinfo"
         >>> _ = info.write_text("flags : fpu avx512f amx_bf16 amx_tile")
-        >>> cpu_has_amx(info), cpu_has_amx(info.with_name("missing"))
+        >>> cpu_has_native_bf16(info), cpu_has_native_bf16(info.with_name("missing"))
         (True, False)
+        >>> _ = info.write_text("flags : fpu avx2 avx512f avx512_bf16")
+        >>> cpu_has_native_bf16(info)
+        True
+        >>> _ = info.write_text("flags : fpu avx2 avx512f avx512_vnni")
+        >>> cpu_has_native_bf16(info)
+        False
     """
     try:
         text = pathlib.Path(cpuinfo).read_text()
     except OSError:
         return False
-    return re.search(r"\bamx_bf16\b", text) is not None
+    return re.search(r"\b(amx_bf16|avx512_bf16)\b", text) is not None
 
 
 OmegaConf.register_new_resolver(
-    "bf16_if_amx", lambda: "bfloat16" if cpu_has_amx() else None, replace=True
+    "bf16_if_native", lambda: "bfloat16" if cpu_has_native_bf16() else None, replace=True
 )
 
 

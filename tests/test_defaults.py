@@ -14,7 +14,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from pddm_torchrl.config import CONF_DIR, apply_profile, cpu_has_amx, known_tasks, validate
+from pddm_torchrl.config import CONF_DIR, apply_profile, cpu_has_native_bf16, known_tasks, validate
 from pddm_torchrl.loop import make_agent, make_batched_env, make_random_collector
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -68,7 +68,7 @@ def test_make_run_trains_the_demo_profile_in_the_precision_of_the_cpu():
     apply_profile(cfg, ["+task=valve", "profile=demo"])
     validate(cfg)
     assert cfg.final_video and cfg.planner.gamma == 5 and cfg.model.warm_start
-    dtype = "bfloat16" if cpu_has_amx() else None
+    dtype = "bfloat16" if cpu_has_native_bf16() else None
     assert cfg.planner.model_dtype == dtype and cfg.model.fit_dtype == dtype
 
 

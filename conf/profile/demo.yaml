@@ -9,8 +9,9 @@ overrides:
   model.hidden_sizes: [128, 128]   # paper: 500 x 500, about 10x the FLOPs a step
   task.epochs: 20                  # 20 epochs a fit, from the last fit's weights
   model.warm_start: true           # (paper: 40 epochs from new weights; its ablation: little difference)
-  # bf16 only where the CPU has AMX (pddm_torchrl.config.cpu_has_amx); float32 elsewhere,
-  # where bf16 is emulated and slower. The run's config.yaml records the choice.
-  planner.model_dtype: ${bf16_if_amx:}
-  model.fit_dtype: ${bf16_if_amx:}
+  # bf16 only where the CPU computes it natively, with AMX or AVX512-BF16
+  # (pddm_torchrl.config.cpu_has_native_bf16); float32 elsewhere, where bf16 is emulated and
+  # slower. The run's config.yaml records the choice.
+  planner.model_dtype: ${bf16_if_native:}
+  model.fit_dtype: ${bf16_if_native:}
   final_video: true

@@ -126,7 +126,8 @@ def fit(
             or in a notebook (none in a log file). Defaults to ``True``.
         compute_dtype (torch.dtype, optional): run the training steps' matrix products under
             ``torch.autocast`` in this dtype (``torch.bfloat16``: about 2x faster on CPUs with
-            AMX); the weights, the optimizer state and the validation loss stay in float32.
+            AMX or AVX512-BF16); the weights, the optimizer state and the validation loss stay
+            in float32.
             Defaults to ``None`` (float32 throughout).
 
     Returns:
