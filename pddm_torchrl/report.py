@@ -25,6 +25,7 @@ PANELS = {
     "turn90": "turn90 success (share of episodes)",
     "turn180": "turn180 success (share of episodes)",
     "original_score": "original code's score",
+    "tracking_error": "pencil tip tracking error (m)",
 }
 #: The panels drawn unless others are asked for.
 DEFAULT_PANELS = ("episode_reward", "success_rate")

@@ -677,7 +677,7 @@ class HandwritingReward(TaskReward):
     paper (``|p_z| <`` :attr:`success_height`); an episode succeeds when it has no drop, its
     mean tracking error is below :attr:`success_distance` and its mean ``|p_z|`` below
     :attr:`success_height`. The original code has no handwriting task, so there is no
-    :meth:`score` and :meth:`episode_measures` returns no measure.
+    :meth:`score`; :meth:`episode_measures` reports the two means the episode rule compares.
 
     Keyword Args:
         observation_key, action_key, reward_key, terminated_key (NestedKey): as in
@@ -787,3 +787,39 @@ class HandwritingReward(TaskReward):
         followed = self.tracking_error(next_observations).mean(-1) < self.success_distance
         on_paper = self.tip_height(next_observations).mean(-1) < self.success_height
         return followed & on_paper & ~terminated.any(-1)
+
+    def episode_measures(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict[str, float]:
+        """The means that :meth:`episode_success` compares with its thresholds, in metres.
+
+        - ``"tracking_error"``: the mean of :meth:`tracking_error` over the observations;
+        - ``"tip_height"``: the mean of :meth:`tip_height` over them.
+
+        Holding the pencil still at its rest point gives a tracking error of about 1.19 cm on
+        the fixed stroke (``docs/tasks.md``). The training loop passes the reset observation
+        too (its target is the rest point): in a 100-step episode it is one row of 101.
+
+        Args:
+            next_observations (Tensor): shape ``[T, 48]`` with ``T >= 1``.
+            terminated (Tensor): bool, shape ``[T]`` or ``[T, 1]``.
+
+        Returns:
+            dict[str, float]: ``tracking_error`` and ``tip_height`` (m).
+
+        Examples:
+            >>> import torch
+            >>> reward = HandwritingReward()
+            >>> observations = torch.zeros(2, reward.layout.dim)
+            >>> observations[:, reward.layout.slice("tip_position")] = torch.tensor(
+            ...     [[0.01, 0.0, 0.002], [0.03, 0.0, 0.0]]
+            ... )
+            >>> measures = reward.episode_measures(observations, torch.zeros(2, dtype=bool))
+            >>> {name: round(value, 4) for name, value in measures.items()}
+            {'tracking_error': 0.02, 'tip_height': 0.001}
+        """
+        self._episode_terminated(next_observations, terminated)
+        return {
+            "tracking_error": float(self.tracking_error(next_observations).mean()),
+            "tip_height": float(self.tip_height(next_observations).mean()),
+        }

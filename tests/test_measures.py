@@ -134,8 +134,23 @@ def test_cube_original_score():
     assert measures == {"original_score": pytest.approx(-(0.5 + 0.5 + 0.3) / 3, abs=1e-5)}
 
 
-def test_handwriting_has_no_original_score():
-    assert HandwritingReward().episode_measures(torch.zeros(4, 48), no_drop(4)) == {}
+def test_handwriting_measures_are_the_means_of_its_success_rule():
+    measures = HandwritingReward().episode_measures(torch.zeros(4, 48), no_drop(4))
+    assert measures == {"tracking_error": 0.0, "tip_height": 0.0}  # and no original_score
+
+
+def test_handwriting_held_still_misses_the_fixed_stroke_by_about_its_mean_radius():
+    # the stroke's centre is the rest point: holding still is off by the stroke's mean radius
+    env = make_env("handwriting", seed=0, max_episode_steps=100)
+    rollout = env.rollout(100, lambda td: td.set("action", torch.zeros(24)))
+    env.close()
+    observations, terminated = rollout["next", "observation"], rollout["next", "terminated"]
+    measures = HandwritingReward().episode_measures(observations, terminated)
+    phase = 2 * math.pi * torch.arange(1, 101) / 100
+    radius = torch.hypot(0.015 * phase.sin(), 0.01 * (2 * phase).sin()).mean()
+    assert measures["tracking_error"] == pytest.approx(float(radius), abs=5e-4)
+    assert measures["tip_height"] < HandwritingReward.success_height
+    assert not HandwritingReward().episode_success(observations, terminated)
 
 
 def test_episode_measures_reject_batches():
