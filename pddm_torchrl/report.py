@@ -14,23 +14,34 @@ import pathlib
 import shlex
 import sys
 
-#: The metrics that can be plotted, with their axis labels.
-PANELS = {
+#: The episode metrics of the collected episodes, with their axis labels.
+EPISODE_PANELS = {
     "episode_reward": "episode reward",
     "success_rate": "success rate",
     "episode_length": "episode length (steps)",
     "drop_rate": "drop rate",
-    "validation_loss": "model validation loss",
     "rotation": "ball-pair rotation (deg)",
     "turn90": "turn90 success (share of episodes)",
     "turn180": "turn180 success (share of episodes)",
     "original_score": "original code's score",
     "tracking_error": "pencil tip tracking error (m)",
 }
+#: The metrics that can be plotted, with their axis labels: the collected episodes', their
+#: ``eval_`` twins (the extra evaluation episodes of ``eval_episodes=``, on the task's
+#: ``eval_options``) and the model's validation loss.
+PANELS = {
+    **EPISODE_PANELS,
+    **{f"eval_{key}": f"{label}, evaluation" for key, label in EPISODE_PANELS.items()},
+    "validation_loss": "model validation loss",
+}
 #: The panels drawn unless others are asked for.
 DEFAULT_PANELS = ("episode_reward", "success_rate")
 #: Panels of shares of episodes, drawn on a fixed 0-1 axis.
-SHARES = {"success_rate", "drop_rate", "turn90", "turn180"}
+SHARES = {
+    prefix + key
+    for key in ("success_rate", "drop_rate", "turn90", "turn180")
+    for prefix in ("", "eval_")
+}
 #: The folder of the recipes the summary's commands run.
 RECIPES = pathlib.Path(__file__).resolve().parents[1] / "recipes"
 

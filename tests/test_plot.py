@@ -38,6 +38,19 @@ def test_unknown_panel_and_missing_column_are_named(tmp_path):
         plot_runs([run], tmp_path / "x.png", panels=("episode_length",))
 
 
+def test_evaluation_episodes_have_their_own_panels(tmp_path):
+    run = fake_run(tmp_path / "a")
+    with pytest.raises(KeyError, match="no column \\['eval_success_rate'\\]"):
+        plot_runs([run], tmp_path / "x.png", panels=("eval_success_rate",))
+    rows = [
+        {"env_steps": 100 * i, "eval_success_rate": i / 3, "eval_tracking_error": 0.01 / i}
+        for i in range(1, 4)
+    ]
+    write_metrics_csv(run / "metrics.csv", rows)
+    out = plot_runs([run], tmp_path / "y.png", panels=("eval_success_rate", "eval_tracking_error"))
+    assert out.read_bytes()[:8] == PNG
+
+
 def test_the_recipe_plots_through_the_package(tmp_path):
     run = fake_run(tmp_path / "a")
     out = tmp_path / "figures" / "curve.png"
