@@ -784,9 +784,18 @@ class HandwritingReward(TaskReward):
             Tensor: bool, shape ``[*B]``.
         """
         terminated = terminated.reshape(next_observations.shape[:-1])
-        followed = self.tracking_error(next_observations).mean(-1) < self.success_distance
-        on_paper = self.tip_height(next_observations).mean(-1) < self.success_height
+        tracking_error, tip_height = self.episode_means(next_observations)
+        followed = tracking_error < self.success_distance
+        on_paper = tip_height < self.success_height
         return followed & on_paper & ~terminated.any(-1)
+
+    def episode_means(self, next_observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Means over the steps of :meth:`tracking_error` and :meth:`tip_height` (m), each
+        ``[*B]`` for ``next_observations`` ``[*B, T, 48]``."""
+        return (
+            self.tracking_error(next_observations).mean(-1),
+            self.tip_height(next_observations).mean(-1),
+        )
 
     def episode_measures(
         self, next_observations: torch.Tensor, terminated: torch.Tensor
@@ -819,7 +828,5 @@ class HandwritingReward(TaskReward):
             {'tracking_error': 0.02, 'tip_height': 0.001}
         """
         self._episode_terminated(next_observations, terminated)
-        return {
-            "tracking_error": float(self.tracking_error(next_observations).mean()),
-            "tip_height": float(self.tip_height(next_observations).mean()),
-        }
+        tracking_error, tip_height = self.episode_means(next_observations)
+        return {"tracking_error": float(tracking_error), "tip_height": float(tip_height)}
