@@ -1,4 +1,4 @@
-# A few minutes on 2 cores: small everything. Applied over the task's values; keys given on
+# A smoke test (baoding: about 15 s on 2 cores): small everything. Applied over the task's values; keys given on
 # the command line win over the profile.
 overrides:
   iterations: 3
