@@ -791,7 +791,18 @@ class HandwritingReward(TaskReward):
 
     def episode_means(self, next_observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Means over the steps of :meth:`tracking_error` and :meth:`tip_height` (m), each
-        ``[*B]`` for ``next_observations`` ``[*B, T, 48]``."""
+        ``[*B]`` for ``next_observations`` ``[*B, T, 48]``.
+
+        Examples:
+            >>> import torch
+            >>> reward = HandwritingReward()
+            >>> observations = torch.zeros(3, 2, reward.layout.dim)
+            >>> tip = reward.layout.slice("tip_position")
+            >>> observations[..., tip] = torch.tensor([0.0, 0.0, 0.004])  # 4 mm over the paper
+            >>> tracking_error, tip_height = reward.episode_means(observations)
+            >>> tip_height
+            tensor([0.0040, 0.0040, 0.0040])
+        """
         return (
             self.tracking_error(next_observations).mean(-1),
             self.tip_height(next_observations).mean(-1),

@@ -1,5 +1,5 @@
-# A smoke test (baoding: about 15 s on 2 cores): small everything. Applied over the task's values; keys given on
-# the command line win over the profile.
+# A smoke test (baoding: about 15 s on 2 cores): small everything. Applied over the task's
+# values; keys given on the command line win over the profile.
 overrides:
   iterations: 3
   random_rollouts: 4
