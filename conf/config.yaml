@@ -18,7 +18,7 @@ random_rollout_length: ${task.random_rollout_length}  # steps of each of them
 random_policy: ${task.random_policy}                  # RandomWalkPolicy: speed_min, speed_max, hold
 random_rollouts_per_iteration: 5  # more random rollouts of task.rollout_length steps each iteration (the original's 5)
 buffer_size: 200000          # transitions kept in D (oldest overwritten beyond; paper scale: 100k)
-resume: false                 # false | true (newest run of this task under runs_root) | a run dir
+resume: false                 # false | true (newest run of this +task= under runs_root) | a run dir
 runs_root: runs
 run_dir: ${hydra:runtime.output_dir}
 eval_episodes: 0              # extra evaluation episodes per iteration (0: report the collected ones)
@@ -29,7 +29,7 @@ retain_freed_memory: true     # glibc keeps freed blocks for reuse (fp32 plannin
 hydra:
   output_subdir: null  # the run saves its own resolved config.yaml once the config is valid
   run:
-    dir: ${runs_root}/${oc.select:task.name,no_task}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
+    dir: ${runs_root}/${oc.select:hydra.runtime.choices.task,no_task}/${now:%Y-%m-%d_%H-%M-%S}_seed${seed}
   sweep:
     dir: ${runs_root}/multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra:job.num}

@@ -251,12 +251,13 @@ def load_checkpoint(
 
 
 def latest_run(runs_root: str | pathlib.Path, task: str) -> pathlib.Path:
-    """The run of ``task`` under ``runs_root`` whose checkpoint was written last."""
+    """The run in ``runs_root/<task>`` (``task``: a ``+task=`` choice) whose checkpoint was
+    written last."""
     folder = pathlib.Path(runs_root) / task
     completes = list(folder.glob(f"*/checkpoint*/{COMPLETE}"))
     if not completes:
         raise FileNotFoundError(
-            f"resume=true but no run of task {task!r} with a checkpoint in {folder}."
+            f"resume=true but no run of +task={task} with a checkpoint in {folder}."
         )
     return max(completes, key=lambda path: path.stat().st_mtime).parent.parent
 

@@ -130,27 +130,31 @@ class TrainingRun:
         self._started = time.perf_counter()
 
     @classmethod
-    def from_config(cls, cfg: DictConfig, command_line: list[str]) -> TrainingRun:
+    def from_config(cls, cfg: DictConfig, command_line: list[str], task: str) -> TrainingRun:
         """The run that ``cfg`` asks for: a new one in ``cfg.run_dir``, or a checkpointed one.
 
-        ``resume=true`` picks the newest run of the task under ``runs_root``; a path picks
-        that run. A resumed run keeps its saved config (the other settings of the command line
-        are ignored), except ``iterations`` where ``command_line`` sets it (a run can be
-        extended) and the process setting ``retain_freed_memory``; top-level settings newer
-        than the run take their current values. Nothing is written.
+        ``resume=true`` picks the newest run under ``runs_root/<task>``, ``task`` being the
+        command line's ``+task=`` choice (``cube8``, not its ``task.name`` ``cube``); a path
+        picks that run. Either must have trained the same ``task.name`` and ``task.options``.
+        A resumed run keeps its saved config (the other settings of the command line are
+        ignored), except ``iterations`` where ``command_line`` sets it (a run can be extended)
+        and the process setting ``retain_freed_memory``; top-level settings newer than the run
+        take their current values. Nothing is written.
         """
         if cfg.resume is False:
             return cls(cfg.run_dir, cfg, resuming=False)
         run_dir = (
-            latest_run(cfg.runs_root, cfg.task.name)
-            if cfg.resume is True
-            else pathlib.Path(cfg.resume)
+            latest_run(cfg.runs_root, task) if cfg.resume is True else pathlib.Path(cfg.resume)
         )
         saved = OmegaConf.load(find_checkpoint(run_dir) / "config.yaml")
-        if saved.task.name != cfg.task.name:
+        trained, asked = (
+            (config.task.name, OmegaConf.to_container(config.task.options, resolve=True))
+            for config in (saved, cfg)
+        )
+        if trained != asked:
             raise ValueError(
-                f"resume={cfg.resume}: the run in {run_dir} trained task {saved.task.name!r}, "
-                f"not {cfg.task.name!r}."
+                f"resume={cfg.resume}: the run in {run_dir} trained task {trained[0]!r} with "
+                f"options {trained[1]}, not +task={task} ({asked[0]!r} with options {asked[1]})."
             )
         if "iterations" in configuration.overridden_keys(command_line):
             saved.iterations = cfg.iterations

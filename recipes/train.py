@@ -47,14 +47,14 @@ from pddm_torchrl.training_run import TrainingRun, iteration_metrics, timed
 
 @hydra.main(config_path="../conf", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
-    configuration.require_task(cfg)
     command_line = list(HydraConfig.get().overrides.task)
-    task_choice = HydraConfig.get().runtime.choices["task"]  # cube8: task.name is cube
-    configuration.apply_profile(cfg, command_line)
     hydra_dir = pathlib.Path(cfg.run_dir)  # made by Hydra before the config is read
     try:  # Everything is checked before anything is written: a bad config stops here.
+        configuration.require_task(cfg)
+        task_choice = HydraConfig.get().runtime.choices["task"]  # cube8: task.name is cube
+        configuration.apply_profile(cfg, command_line)
         configuration.validate(cfg)
-        run = TrainingRun.from_config(cfg, command_line)
+        run = TrainingRun.from_config(cfg, command_line, task_choice)
         cfg = run.config
         task, options, T = cfg.task.name, dict(cfg.task.options), cfg.task.rollout_length
         learned = OmegaConf.select(cfg, "model.fit", default=True)  # false: the simulator

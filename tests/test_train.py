@@ -29,8 +29,7 @@ def only_run(root: Path, task: str) -> Path:
 def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
     extra = ["video=true", "final_video=true"] if task == "valve" else []
     result = train(f"+task={task}", "profile=tiny", f"runs_root={tmp_path}", *extra)
-    env_task = task.split("8")[0].removesuffix("_arbitrary")
-    run_dir = only_run(tmp_path, env_task)
+    run_dir = only_run(tmp_path, task)  # runs/<the +task= choice>/, cube8 beside cube
     rows = read_metrics(run_dir)
     assert [int(row["iteration"]) for row in rows] == [1, 2]
     assert int(rows[-1]["env_steps"]) > int(rows[0]["env_steps"])
@@ -41,6 +40,7 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
     # Not a terminal: plain lines, one per iteration, no bars; then the summary.
     output = result.stdout + result.stderr
     assert "\r" not in output and "fit:" not in output and "collect:" not in output
+    env_task = task.split("8")[0].removesuffix("_arbitrary")
     assert re.search(rf"\[{env_task}\] iteration 2/2: success \d\.\d\d, .* env steps", output)
     assert f"+task={task} resume=" in output and f"{run_dir}/learning_curve.png" in output
     if extra:
@@ -238,6 +238,21 @@ def test_resume_keeps_the_saved_iterations_and_refuses_a_run_in_use(tmp_path):
     assert [int(row["iteration"]) for row in read_metrics(run_dir)] == [1, 2]
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=True)
     assert state["iteration"] == 2
+
+
+def test_resume_never_takes_a_run_of_another_variant_of_the_task(tmp_path):
+    """cube8 shares cube's ``task.name``: its runs live in runs/cube8 and cube never resumes
+    them, neither by ``resume=true`` nor by their path."""
+    train("+task=cube8", "profile=tiny", "iterations=1", f"runs_root={tmp_path}")
+    cube8_run = only_run(tmp_path, "cube8")
+    newest = train("+task=cube", f"runs_root={tmp_path}", "resume=true", check=False)
+    assert newest.returncode != 0
+    assert f"no run of +task=cube with a checkpoint in {tmp_path / 'cube'}" in newest.stderr
+    by_path = train("+task=cube", f"runs_root={tmp_path}", f"resume={cube8_run}", check=False)
+    assert by_path.returncode != 0
+    assert "with options {'num_goals': 8}, not +task=cube ('cube' with options" in by_path.stderr
+    train("+task=cube8", f"runs_root={tmp_path}", "resume=true", timeout=120)
+    assert [int(row["iteration"]) for row in read_metrics(cube8_run)] == [1]
 
 
 FULL_DISK_AT_THIRD_CHECKPOINT = """
