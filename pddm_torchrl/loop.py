@@ -300,13 +300,35 @@ def make_random_collector(
 
 def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, float]:
     """Return, length, success rate, drop rate and the task's measures of the complete
-    episodes in a batch.
+    episodes in a batch, and for a task with named goals the same split by goal.
 
     An episode is complete when its last transition is ``done`` (a drop or the time limit);
     success follows ``reward.episode_success`` and the measures ``reward.episode_measures``
     (e.g. baoding's rotation and turn90/turn180 success, the original code's score), taken
     over the episode's observations from its first one on and averaged over the episodes
-    (``docs/tasks.md``).
+    (``docs/tasks.md``). Where ``reward.episode_goal`` names each episode's goal (the cube),
+    ``episodes/<goal>``, ``success_rate/<goal>`` and ``drop_rate/<goal>`` give the episodes of
+    each goal met in the batch, in goal-name order.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from pddm_torchrl.rewards import CubeReward
+        >>> observation = torch.zeros(4, 43)
+        >>> observation[:, 26] = 0.24  # the cube at rest in the palm,
+        >>> observation[:, 29] = torch.pi / 2  # turned left 90 degrees
+        >>> observation[:2, 42] = torch.pi / 2  # the first episode's goal: left_90 (reached)
+        >>> observation[2:, 42] = -torch.pi / 4  # the second's: right_45 (missed)
+        >>> batch = TensorDict({
+        ...     "collector": {"traj_ids": torch.tensor([0, 0, 1, 1])},
+        ...     "observation": observation,
+        ...     "next": {"observation": observation, "reward": torch.zeros(4, 1),
+        ...              "done": torch.tensor([[False], [True], [False], [True]]),
+        ...              "terminated": torch.zeros(4, 1, dtype=torch.bool)},
+        ... }, batch_size=[4])
+        >>> metrics = episode_metrics(batch, CubeReward())
+        >>> metrics["success_rate"], metrics["success_rate/left_90"], metrics["episodes/right_45"]
+        (0.5, 1.0, 1)
     """
     trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
     mask = trajectories["collector", "mask"]
@@ -314,7 +336,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
     last = (lengths - 1).clamp_min(0)
     rows = torch.arange(len(lengths))
     complete = trajectories["next", "done"].squeeze(-1)[rows, last] & (lengths > 0)
-    returns, successes, drops, steps, measures = [], [], [], [], []
+    returns, successes, drops, steps, measures, goals = [], [], [], [], [], []
     for index in torch.nonzero(complete).flatten().tolist():
         length = int(lengths[index])
         steps.append(length)
@@ -326,12 +348,13 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         observations = torch.cat([episode["observation"][:1], episode["next", "observation"]])
         started = torch.cat([torch.zeros_like(terminated[:1]), terminated])
         measures.append(reward.episode_measures(observations, started))
+        goals.append(reward.episode_goal(observations))
     names = list(dict.fromkeys(name for episode in measures for name in episode))
     if not returns:
         nan = {"episode_reward", "episode_length", "success_rate", "drop_rate", *names}
         return {"episodes": 0, **dict.fromkeys(sorted(nan), math.nan)}
     count = len(returns)
-    return {
+    metrics = {
         "episodes": count,
         "episode_reward": sum(returns) / count,
         "episode_length": sum(steps) / count,
@@ -339,6 +362,12 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         "drop_rate": sum(drops) / count,
         **{name: sum(episode[name] for episode in measures) / count for name in names},
     }
+    for goal in sorted(set(goals) - {None}):
+        episodes = [index for index, name in enumerate(goals) if name == goal]
+        metrics[f"episodes/{goal}"] = len(episodes)
+        metrics[f"success_rate/{goal}"] = sum(successes[i] for i in episodes) / len(episodes)
+        metrics[f"drop_rate/{goal}"] = sum(drops[i] for i in episodes) / len(episodes)
+    return metrics
 
 
 def evaluate_episodes(
@@ -383,11 +412,16 @@ def evaluate_episodes(
 
 
 def write_metrics_csv(path, rows: list[dict]) -> None:
-    """Write every iteration's metrics to one CSV file (rewritten whole: it is small)."""
+    """Write every iteration's metrics to one CSV file (rewritten whole: it is small).
+
+    The columns are those of every row, in order of first appearance; a row without one (an
+    iteration that met no episode of a goal, or one written before the column existed) holds
+    ``nan`` there.
+    """
     import csv
 
     columns = list(dict.fromkeys(key for row in rows for key in row))
     with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=columns)
+        writer = csv.DictWriter(file, fieldnames=columns, restval="nan")
         writer.writeheader()
         writer.writerows(rows)

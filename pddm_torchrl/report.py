@@ -29,9 +29,16 @@ EPISODE_PANELS = {
 #: The metrics that can be plotted, with their axis labels: the collected episodes', their
 #: ``eval_`` twins (the extra evaluation episodes of ``eval_episodes=``, on the task's
 #: ``eval_options``) and the model's validation loss.
+#: Panels of a metric split by goal (``<metric>/<goal>`` columns, the cube's), one line per goal.
+GOAL_PANELS = {
+    f"{prefix}{key}_by_goal": f"{label}{suffix}, by goal"
+    for key, label in (("success_rate", "success rate"), ("drop_rate", "drop rate"))
+    for prefix, suffix in (("", ""), ("eval_", ", evaluation"))
+}
 PANELS = {
     **EPISODE_PANELS,
     **{f"eval_{key}": f"{label}, evaluation" for key, label in EPISODE_PANELS.items()},
+    **GOAL_PANELS,
     "validation_loss": "model validation loss",
 }
 #: The panels drawn unless others are asked for.
@@ -41,7 +48,7 @@ SHARES = {
     prefix + key
     for key in ("success_rate", "drop_rate", "turn90", "turn180")
     for prefix in ("", "eval_")
-}
+} | set(GOAL_PANELS)
 #: The folder of the recipes the summary's commands run.
 RECIPES = pathlib.Path(__file__).resolve().parents[1] / "recipes"
 
@@ -66,6 +73,37 @@ def read_metrics(run_dir: str | pathlib.Path) -> dict[str, list[float]]:
     with open(path) as file:
         rows = list(csv.DictReader(file))
     return {key: [float(row[key]) for row in rows] for key in rows[0]} if rows else {}
+
+
+def panel_lines(metrics: dict[str, list[float]], panel: str) -> dict[str, list[float]]:
+    """The lines of one panel from a run's metrics, by label: the panel's column, or for a
+    panel of :data:`GOAL_PANELS` every ``<metric>/<goal>`` column, labelled by goal.
+
+    Raises:
+        KeyError: where the metrics lack the panel's column(s).
+
+    Examples:
+        >>> metrics = {"success_rate": [0.5], "success_rate/left_90": [1.0],
+        ...            "success_rate/right_90": [0.0]}
+        >>> panel_lines(metrics, "success_rate_by_goal")
+        {'left_90': [1.0], 'right_90': [0.0]}
+    """
+    if panel not in GOAL_PANELS:
+        if panel not in metrics:
+            raise KeyError(f"no column {panel!r}")
+        return {"": metrics[panel]}
+    prefix = panel.removesuffix("_by_goal") + "/"
+    lines = {
+        key.removeprefix(prefix): values
+        for key, values in metrics.items()
+        if key.startswith(prefix)
+    }
+    if not lines:
+        raise KeyError(
+            f"no {prefix}<goal> columns: its task has no named goals, or it was trained "
+            "before they were recorded"
+        )
+    return lines
 
 
 def plot_runs(
@@ -110,14 +148,20 @@ def plot_runs(
         raise ValueError(f"Unknown panels {unknown}; choose from {list(PANELS)}.")
     figure = Figure(figsize=(5 * len(panels), 3.6))
     axes = figure.subplots(1, len(panels), squeeze=False)[0]
+    several = len(run_dirs) > 1
     for run_dir in map(pathlib.Path, run_dirs):
         metrics = read_metrics(run_dir)
-        missing = [key for key in panels if key not in metrics]
-        if missing:
-            raise KeyError(f"{run_dir}/metrics.csv has no column {missing}.")
         for axis, key in zip(axes, panels, strict=True):
-            axis.plot(metrics["env_steps"], metrics[key], marker="o", label=run_dir.name)
+            try:
+                lines = panel_lines(metrics, key)
+            except KeyError as error:
+                raise KeyError(f"{run_dir}/metrics.csv: {error.args[0]}.") from None
+            for goal, values in lines.items():
+                label = ": ".join(filter(None, (run_dir.name if several or not goal else "", goal)))
+                axis.plot(metrics["env_steps"], values, marker="o", label=label)
     for axis, key in zip(axes, panels, strict=True):
+        if key in GOAL_PANELS:
+            axis.legend(fontsize=7)
         axis.set_xlabel("env steps")
         axis.set_ylabel(PANELS[key])
         axis.grid(alpha=0.3)

@@ -142,6 +142,18 @@ class TaskReward(TensorDictModuleBase):
         score = self.score(next_observations[-self.score_steps :])
         return {} if score is None else {"original_score": float(score.mean())}
 
+    def episode_goal(self, next_observations: torch.Tensor) -> str | None:
+        """The name of the goal one episode pursued, for a task that draws one of a set of
+        named goals per episode (the cube's); ``None`` for the others (the base class).
+
+        :func:`~pddm_torchrl.loop.episode_metrics` splits success and drops by it.
+
+        Args:
+            next_observations (Tensor): the episode's next observations, shape
+                ``[T, layout.dim]`` with ``T >= 1``.
+        """
+        return None
+
     def _episode_terminated(
         self, next_observations: torch.Tensor, terminated: torch.Tensor
     ) -> torch.Tensor:
@@ -547,6 +559,22 @@ def quaternion_to_rpy(quaternion: torch.Tensor) -> torch.Tensor:
     return torch.stack([roll, pitch, yaw], dim=-1)
 
 
+_QUARTER, _EIGHTH = math.pi / 2, math.pi / 4
+#: The cube's goal orientations (roll, pitch, yaw in rad, see :func:`quaternion_to_rpy`) by
+#: name, as seen from behind the wrist looking along the fingers
+#: (:mod:`pddm_torchrl.tasks.cube` draws them, ``docs/tasks.md`` shows them).
+CUBE_GOALS = {
+    "left_90": (0.0, 0.0, _QUARTER),
+    "right_90": (0.0, 0.0, -_QUARTER),
+    "left_45": (0.0, 0.0, _EIGHTH),
+    "right_45": (0.0, 0.0, -_EIGHTH),
+    "up_90": (_QUARTER, 0.0, 0.0),
+    "down_90": (-_QUARTER, 0.0, 0.0),
+    "up_45": (_EIGHTH, 0.0, 0.0),
+    "down_45": (-_EIGHTH, 0.0, 0.0),
+}
+
+
 class CubeReward(TaskReward):
     """In-hand cube reorientation reward (paper, Table 2).
 
@@ -626,6 +654,26 @@ class CubeReward(TaskReward):
         """No drop and ``||e|| <`` :attr:`success_threshold`, bool of shape ``[*B]``."""
         error = self.orientation_error(next_observation)
         return (error < self.success_threshold) & ~self.dropped(next_observation)
+
+    def episode_goal(self, next_observations: torch.Tensor) -> str:
+        """The name in :data:`CUBE_GOALS` of the episode's ``goal_rpy`` (its first step's);
+        a goal not among them is named by its angles in degrees, e.g. ``"rpy(30,0,0)"``.
+
+        Examples:
+            >>> import math, torch
+            >>> observations = torch.zeros(4, 43)
+            >>> observations[:, 40] = math.pi / 4  # goal roll 45 degrees
+            >>> CubeReward().episode_goal(observations)
+            'up_45'
+            >>> observations[:, 40] = math.pi / 6
+            >>> CubeReward().episode_goal(observations)
+            'rpy(30,0,0)'
+        """
+        goal = self.layout.get(next_observations[0], "goal_rpy")
+        for name, angles in CUBE_GOALS.items():
+            if torch.allclose(goal, goal.new_tensor(angles), atol=1e-4):
+                return name
+        return "rpy({})".format(",".join(f"{math.degrees(a):.0f}" for a in goal.tolist()))
 
     def score(self, next_observation: torch.Tensor) -> torch.Tensor:
         """The original code's score ``-||e||`` (rad), shape ``[*B]``.

@@ -30,7 +30,7 @@ from pddm_torchrl.checkpoint import (
     save_checkpoint,
 )
 from pddm_torchrl.loop import episode_metrics, write_metrics_csv
-from pddm_torchrl.report import duration, plot_runs, run_summary
+from pddm_torchrl.report import DEFAULT_PANELS, duration, plot_runs, run_summary
 from pddm_torchrl.rewards import TaskReward
 
 
@@ -253,8 +253,9 @@ class TrainingRun:
         )
 
     def report(self, task: str, files: dict[str, pathlib.Path] | None = None) -> None:
-        """Draw ``learning_curve.png`` (as ``recipes/plot.py`` does) and print the summary:
-        success, env steps, wall clock, the ``files`` written and the next commands.
+        """Draw ``learning_curve.png`` (as ``recipes/plot.py`` does: episode reward, success
+        rate, and success by goal for a task with named goals) and print the summary: success,
+        env steps, wall clock, the ``files`` written and the next commands.
 
         Args:
             task (str): the task config the run was started with (``+task=<task>``).
@@ -263,7 +264,9 @@ class TrainingRun:
         files = dict(files or {})
         if self.state["metrics"]:
             title = f"{task}, seed {self.config.seed}"
-            curve = plot_runs([self.run_dir], self.run_dir / "learning_curve.png", title)
+            by_goal = any(key.startswith("success_rate/") for key in self.state["metrics"][-1])
+            panels = (*DEFAULT_PANELS, "success_rate_by_goal") if by_goal else DEFAULT_PANELS
+            curve = plot_runs([self.run_dir], self.run_dir / "learning_curve.png", title, panels)
             files = {"learning curve": curve, **files}
         elapsed = time.perf_counter() - self._started
         summary = run_summary(

@@ -12,7 +12,7 @@ from pddm_torchrl.checkpoint import find_checkpoint, load_checkpoint, save_check
 from pddm_torchrl.config import apply_profile, known_tasks, overridden_keys, validate
 from pddm_torchrl.loop import episode_metrics, make_buffer
 from pddm_torchrl.models import EnsembleDynamics
-from pddm_torchrl.rewards import VALVE_LAYOUT, ValveReward
+from pddm_torchrl.rewards import CUBE_GOALS, CUBE_LAYOUT, VALVE_LAYOUT, CubeReward, ValveReward
 
 CONF_DIR = pathlib.Path(__file__).resolve().parents[1] / "conf"
 
@@ -159,6 +159,50 @@ def test_episode_metrics_count_complete_episodes_only():
         "episode_length": 3.0,
         "success_rate": 1.0,
         "drop_rate": 0.0,
+    }
+
+
+def cube_episode(goal: str, yaw: float, heights: list[float]) -> TensorDict:
+    """One cube episode at a fixed yaw, one step per cube height (a drop below 0.14 m)."""
+    observation = torch.zeros(len(heights), CUBE_LAYOUT.dim)
+    observation[:, CUBE_LAYOUT.slice("goal_rpy")] = torch.tensor(CUBE_GOALS[goal])
+    observation[:, CUBE_LAYOUT.slice("cube_rpy")] = torch.tensor([0.0, 0.0, yaw])
+    observation[:, CUBE_LAYOUT.slice("cube_position")] = torch.tensor([[0, 0, h] for h in heights])
+    dropped = torch.tensor(heights).unsqueeze(-1) < CubeReward.drop_height
+    done = torch.zeros_like(dropped)
+    done[-1] = True
+    return TensorDict(
+        {
+            "observation": observation,
+            "next": {
+                "observation": observation,
+                "reward": torch.zeros_like(dropped, dtype=torch.float32),
+                "done": done,
+                "terminated": dropped,
+            },
+        },
+        batch_size=[len(heights)],
+    )
+
+
+def test_episode_metrics_split_success_and_drops_by_goal():
+    episodes = [
+        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.24]),  # reached
+        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.10]),  # dropped at the goal
+        cube_episode("down_45", yaw=0.0, heights=[0.24, 0.24, 0.24]),  # missed
+    ]
+    batch = torch.cat(episodes)
+    batch["collector", "traj_ids"] = torch.tensor([0, 0, 1, 1, 2, 2, 2])
+    metrics = episode_metrics(batch, CubeReward())
+    assert metrics["success_rate"] == pytest.approx(1 / 3)
+    goal_columns = {key: value for key, value in metrics.items() if "/" in key}
+    assert goal_columns == {
+        "episodes/down_45": 1,
+        "success_rate/down_45": 0.0,
+        "drop_rate/down_45": 0.0,
+        "episodes/left_90": 2,
+        "success_rate/left_90": 0.5,
+        "drop_rate/left_90": 0.5,
     }
 
 

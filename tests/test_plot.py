@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from pddm_torchrl.loop import write_metrics_csv
-from pddm_torchrl.report import plot_runs, run_summary
+from pddm_torchrl.report import plot_runs, read_metrics, run_summary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -34,13 +34,13 @@ def test_unknown_panel_and_missing_column_are_named(tmp_path):
     run = fake_run(tmp_path / "old", with_length=False)
     with pytest.raises(ValueError, match="Unknown panels \\['return'\\]"):
         plot_runs([run], tmp_path / "x.png", panels=("return",))
-    with pytest.raises(KeyError, match="no column \\['episode_length'\\]"):
+    with pytest.raises(KeyError, match="no column 'episode_length'"):
         plot_runs([run], tmp_path / "x.png", panels=("episode_length",))
 
 
 def test_evaluation_episodes_have_their_own_panels(tmp_path):
     run = fake_run(tmp_path / "a")
-    with pytest.raises(KeyError, match="no column \\['eval_success_rate'\\]"):
+    with pytest.raises(KeyError, match="no column 'eval_success_rate'"):
         plot_runs([run], tmp_path / "x.png", panels=("eval_success_rate",))
     rows = [
         {"env_steps": 100 * i, "eval_success_rate": i / 3, "eval_tracking_error": 0.01 / i}
@@ -48,6 +48,23 @@ def test_evaluation_episodes_have_their_own_panels(tmp_path):
     ]
     write_metrics_csv(run / "metrics.csv", rows)
     out = plot_runs([run], tmp_path / "y.png", panels=("eval_success_rate", "eval_tracking_error"))
+    assert out.read_bytes()[:8] == PNG
+
+
+def test_success_by_goal_has_a_line_per_goal_and_nan_where_a_goal_was_not_met(tmp_path):
+    run = fake_run(tmp_path / "cube")
+    with pytest.raises(KeyError, match="no success_rate/<goal> columns"):
+        plot_runs([run], tmp_path / "x.png", panels=("success_rate_by_goal",))
+    rows = [
+        {"env_steps": 100, "success_rate": 0.5, "success_rate/left_90": 0.5},
+        {"env_steps": 200, "success_rate": 0.5, "success_rate/left_90": 0.0,
+         "success_rate/up_45": 1.0},
+    ]  # fmt: skip
+    write_metrics_csv(run / "metrics.csv", rows)
+    metrics = read_metrics(run)
+    assert metrics["success_rate/left_90"] == [0.5, 0.0]
+    assert metrics["success_rate/up_45"][0] != metrics["success_rate/up_45"][0]  # nan
+    out = plot_runs([run, run], tmp_path / "y.png", panels=("success_rate_by_goal",))
     assert out.read_bytes()[:8] == PNG
 
 

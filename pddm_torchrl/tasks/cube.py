@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from dm_control.rl import control
 
+from pddm_torchrl.rewards import CUBE_GOALS as GOALS
 from pddm_torchrl.rewards import CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks.adroit import (
     HAND_JOINTS,
@@ -65,19 +66,6 @@ ZERO_ACTION_POSE = dict(
     )
 )  # fmt: skip
 
-_QUARTER, _EIGHTH = math.pi / 2, math.pi / 4
-#: Goal orientations (roll, pitch, yaw in rad, see :func:`~pddm_torchrl.rewards.quaternion_to_rpy`)
-#: by name.
-GOALS = {
-    "left_90": (0.0, 0.0, _QUARTER),
-    "right_90": (0.0, 0.0, -_QUARTER),
-    "left_45": (0.0, 0.0, _EIGHTH),
-    "right_45": (0.0, 0.0, -_EIGHTH),
-    "up_90": (_QUARTER, 0.0, 0.0),
-    "down_90": (-_QUARTER, 0.0, 0.0),
-    "up_45": (_EIGHTH, 0.0, 0.0),
-    "down_45": (-_EIGHTH, 0.0, 0.0),
-}
 #: The goals of each value of the ``num_goals`` option, drawn uniformly at every reset.
 GOAL_SETS = {2: ("left_90", "right_90"), 8: tuple(GOALS)}
 #: The camera that shows the task (camera 0): in front of the thumb, above the palm.
