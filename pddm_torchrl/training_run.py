@@ -108,6 +108,9 @@ class TrainingRun:
         run_dir (path): the run directory.
         config (DictConfig): the run's validated config.
         resuming (bool): whether ``run_dir`` holds a checkpoint to continue from.
+        task (str, optional): the task as the command line chose it (``+task=cube8``), which
+            the progress lines, the summary and its commands name. Defaults to
+            ``config.task.name``.
 
     Examples:
         >>> import tempfile
@@ -119,10 +122,18 @@ class TrainingRun:
         [1, 2, 3]
     """
 
-    def __init__(self, run_dir: str | pathlib.Path, config: DictConfig, *, resuming: bool):
+    def __init__(
+        self,
+        run_dir: str | pathlib.Path,
+        config: DictConfig,
+        *,
+        resuming: bool,
+        task: str | None = None,
+    ):
         self.run_dir = pathlib.Path(run_dir)
         self.config = config
         self.resuming = resuming
+        self.task = task or config.task.name
         self.state = {"iteration": 0, "metrics": [], "wall_clock": 0.0, "optimizer": None}
         self._lock = self._logger = self._bar = None
         self._model = self._dataset = self._optimizer = None
@@ -142,7 +153,7 @@ class TrainingRun:
         take their current values. Nothing is written.
         """
         if cfg.resume is False:
-            return cls(cfg.run_dir, cfg, resuming=False)
+            return cls(cfg.run_dir, cfg, resuming=False, task=task)
         run_dir = (
             latest_run(cfg.runs_root, task) if cfg.resume is True else pathlib.Path(cfg.resume)
         )
@@ -162,7 +173,7 @@ class TrainingRun:
         for key in cfg.keys() - saved.keys():
             saved[key] = cfg[key]
         configuration.validate(saved)
-        return cls(run_dir, saved, resuming=True)
+        return cls(run_dir, saved, resuming=True, task=task)
 
     def open(
         self,
@@ -194,7 +205,7 @@ class TrainingRun:
         if self._optimizer is not None:
             self._optimizer.load_state_dict(self.state["optimizer"])
         say(
-            f"[{self.config.task.name}] resuming {self.run_dir} after iteration "
+            f"[{self.task}] resuming {self.run_dir} after iteration "
             f"{self.state['iteration']} of {self.config.iterations}"
         )
 
@@ -216,7 +227,7 @@ class TrainingRun:
         self._bar = tqdm(
             total=self.config.iterations,
             initial=self.state["iteration"],
-            desc=self.config.task.name,
+            desc=self.task,
             unit="it",
             disable=None,
         )
@@ -246,24 +257,23 @@ class TrainingRun:
         self._bar.set_postfix(success=f"{metrics['success_rate']:.2f}")
         left = (self.config.iterations - iteration) * seconds  # at this pace
         say(
-            f"[{self.config.task.name}] iteration {iteration}/{self.config.iterations}: "
+            f"[{self.task}] iteration {iteration}/{self.config.iterations}: "
             f"success {metrics['success_rate']:.2f}, reward {metrics['episode_reward']:.1f}, "
             f"drops {metrics['drop_rate']:.2f}, {metrics['env_steps']} env steps, "
             f"{duration(self.state['wall_clock'])}" + (f", ~{duration(left)} left" if left else "")
         )
 
-    def report(self, task: str, files: dict[str, pathlib.Path] | None = None) -> None:
+    def report(self, files: dict[str, pathlib.Path] | None = None) -> None:
         """Draw ``learning_curve.png`` (as ``recipes/plot.py`` does: episode reward, success
         rate, and success by goal for a task with named goals) and print the summary: success,
         env steps, wall clock, the ``files`` written and the next commands.
 
         Args:
-            task (str): the task config the run was started with (``+task=<task>``).
             files (dict, optional): more files the run wrote, label to path.
         """
         files = dict(files or {})
         if self.state["metrics"]:
-            title = f"{task}, seed {self.config.seed}"
+            title = f"{self.task}, seed {self.config.seed}"
             by_goal = any(key.startswith("success_rate/") for key in self.state["metrics"][-1])
             panels = (*DEFAULT_PANELS, "success_rate_by_goal") if by_goal else DEFAULT_PANELS
             curve = plot_runs([self.run_dir], self.run_dir / "learning_curve.png", title, panels)
@@ -272,7 +282,7 @@ class TrainingRun:
         summary = run_summary(
             self.run_dir,
             self.state["metrics"],
-            task=task,
+            task=self.task,
             wall_clock=self.state["wall_clock"],
             elapsed=elapsed,
             files=files,
@@ -285,7 +295,7 @@ class TrainingRun:
         self.state["seed_data"] = episode_metrics(seed_data, reward)
         self.checkpoint()
         say(
-            f"[{self.config.task.name}] seed data: {len(self._dataset)} random-walk steps, mean "
+            f"[{self.task}] seed data: {len(self._dataset)} random-walk steps, mean "
             f"episode length {self.state['seed_data']['episode_length']:.1f} of "
             f"{self.config.random_rollout_length}"
         )

@@ -180,7 +180,7 @@ def main(cfg: DictConfig) -> None:
             reward=reward,
             video_path=files["final policy"],
         )
-    run.report(task_choice, files)
+    run.report(files)
 
 
 if __name__ == "__main__":

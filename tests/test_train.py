@@ -34,14 +34,15 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
     assert [int(row["iteration"]) for row in rows] == [1, 2]
     assert int(rows[-1]["env_steps"]) > int(rows[0]["env_steps"])
     assert all(row["train_loss"] not in ("", "nan") for row in rows)
+    by_goal = [key for key in rows[0] if key.startswith("success_rate/")]
+    assert bool(by_goal) == task.startswith("cube")  # the cube's goals are named
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=False)
     assert state["iteration"] == 2
     assert (run_dir / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     # Not a terminal: plain lines, one per iteration, no bars; then the summary.
     output = result.stdout + result.stderr
     assert "\r" not in output and "fit:" not in output and "collect:" not in output
-    env_task = task.split("8")[0].removesuffix("_arbitrary")
-    assert re.search(rf"\[{env_task}\] iteration 2/2: success \d\.\d\d, .* env steps", output)
+    assert re.search(rf"\[{task}\] iteration 2/2: success \d\.\d\d, .* env steps", output)
     assert f"+task={task} resume=" in output and f"{run_dir}/learning_curve.png" in output
     if extra:
         videos = sorted((run_dir / "videos").glob("*.mp4"))
