@@ -49,6 +49,7 @@ from pddm_torchrl.training_run import TrainingRun, iteration_metrics, timed
 def main(cfg: DictConfig) -> None:
     command_line = list(HydraConfig.get().overrides.task)
     hydra_dir = pathlib.Path(cfg.run_dir)  # made by Hydra before the config is read
+    runs_root = pathlib.Path(cfg.runs_root).resolve()
     try:  # Everything is checked before anything is written: a bad config stops here.
         configuration.require_task(cfg)
         task_choice = HydraConfig.get().runtime.choices["task"]  # cube8: task.name is cube
@@ -67,9 +68,14 @@ def main(cfg: DictConfig) -> None:
         )
         K = cfg.random_rollouts_per_iteration if learned else 0
         extra_random = random_collector(K, T) if K else None
-    finally:
-        if hydra_dir.is_dir() and not any(hydra_dir.iterdir()):
-            hydra_dir.rmdir()
+    finally:  # Hydra's run folder, if unused, and the folders it made for it under runs_root
+        for folder in (hydra_dir, *hydra_dir.parents):
+            folder = folder.resolve()
+            if not folder.is_relative_to(runs_root) or folder == runs_root:
+                break
+            if not folder.is_dir() or any(folder.iterdir()):
+                break
+            folder.rmdir()
     if cfg.retain_freed_memory:
         retain_freed_memory()
     optimizer = None

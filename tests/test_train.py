@@ -156,8 +156,8 @@ def test_bad_configs_fail_fast_naming_the_key(overrides, message, tmp_path):
     result = train(*overrides, f"runs_root={tmp_path}", check=False, timeout=120)
     assert result.returncode != 0
     assert re.search(message, result.stderr + result.stdout)
-    written = [path for path in tmp_path.rglob("*") if path.is_file()]
-    assert not written, f"files written before the config was valid: {written}"
+    written = list(tmp_path.rglob("*"))
+    assert not written, f"files or folders made before the config was valid: {written}"
 
 
 def test_wandb_offline_run_creates_files(tmp_path):
