@@ -26,15 +26,15 @@ EPISODE_PANELS = {
     "original_score": "original code's score",
     "tracking_error": "pencil tip tracking error (m)",
 }
-#: The metrics that can be plotted, with their axis labels: the collected episodes', their
-#: ``eval_`` twins (the extra evaluation episodes of ``eval_episodes=``, on the task's
-#: ``eval_options``) and the model's validation loss.
 #: Panels of a metric split by goal (``<metric>/<goal>`` columns, the cube's), one line per goal.
 GOAL_PANELS = {
     f"{prefix}{key}_by_goal": f"{label}{suffix}, by goal"
     for key, label in (("success_rate", "success rate"), ("drop_rate", "drop rate"))
     for prefix, suffix in (("", ""), ("eval_", ", evaluation"))
 }
+#: The metrics that can be plotted, with their axis labels: the collected episodes', their
+#: ``eval_`` twins (the extra evaluation episodes of ``eval_episodes=``, on the task's
+#: ``eval_options``), the split by goal and the model's validation loss.
 PANELS = {
     **EPISODE_PANELS,
     **{f"eval_{key}": f"{label}, evaluation" for key, label in EPISODE_PANELS.items()},
