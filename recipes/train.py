@@ -69,9 +69,9 @@ def main(cfg: DictConfig) -> None:
         K = cfg.random_rollouts_per_iteration if learned else 0
         extra_random = random_collector(K, T) if K else None
     finally:  # Hydra's run folder, if unused, and the folders it made for it under runs_root
-        for folder in (hydra_dir, *hydra_dir.parents):
-            folder = folder.resolve()
-            if not folder.is_relative_to(runs_root) or folder == runs_root:
+        made = hydra_dir.resolve()
+        for folder in (made, *made.parents):
+            if folder == runs_root or not folder.is_relative_to(runs_root):
                 break
             if not folder.is_dir() or any(folder.iterdir()):
                 break

@@ -72,7 +72,7 @@ def test_observation_slices_hold_the_physics_state(env):
         physics.model.name2id("cube", "body"), world_velocity, 0,
     )  # fmt: skip
     np.testing.assert_allclose(field("cube_angular_velocity"), world_velocity[:3], atol=1e-12)
-    np.testing.assert_allclose(field("goal_rpy"), cube.GOALS[env.task.goal_name])
+    np.testing.assert_allclose(field("goal_rpy"), cube.CUBE_GOALS[env.task.goal_name])
 
 
 def test_quaternion_to_rpy_inverts_mujoco_euler_angles():
@@ -98,7 +98,8 @@ def test_quaternion_to_rpy_inverts_mujoco_euler_angles():
 def test_goals_turn_the_fingertip_face_as_named(goal, face_normal):
     # The face looking along the fingers (world +y) at the identity orientation.
     turned = np.empty(3)
-    mujoco.mju_rotVecQuat(turned, np.array([0.0, 1.0, 0.0]), euler_quaternion(cube.GOALS[goal]))
+    goal_quaternion = euler_quaternion(cube.CUBE_GOALS[goal])
+    mujoco.mju_rotVecQuat(turned, np.array([0.0, 1.0, 0.0]), goal_quaternion)
     np.testing.assert_allclose(turned, face_normal, atol=1e-12)
 
 
@@ -185,7 +186,7 @@ def test_each_reset_draws_a_goal_of_its_set_before_the_first_observation(num_goa
     for _ in range(10 if num_goals == 2 else 40):
         observation = env.reset().observation
         names.append(env.task.goal_name)
-        np.testing.assert_array_equal(observation["goal_rpy"], cube.GOALS[names[-1]])
+        np.testing.assert_array_equal(observation["goal_rpy"], cube.CUBE_GOALS[names[-1]])
     assert set(names) == set(cube.GOAL_SETS[num_goals])
     assert any(previous != name for previous, name in zip(names[:-1], names[1:], strict=True))
 

@@ -21,8 +21,7 @@ import numpy as np
 import torch
 from dm_control.rl import control
 
-from pddm_torchrl.rewards import CUBE_GOALS as GOALS
-from pddm_torchrl.rewards import CubeReward, quaternion_to_rpy
+from pddm_torchrl.rewards import CUBE_GOALS, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks.adroit import (
     HAND_JOINTS,
     MAX_JOINT_SPEED,
@@ -67,7 +66,7 @@ ZERO_ACTION_POSE = dict(
 )  # fmt: skip
 
 #: The goals of each value of the ``num_goals`` option, drawn uniformly at every reset.
-GOAL_SETS = {2: ("left_90", "right_90"), 8: tuple(GOALS)}
+GOAL_SETS = {2: ("left_90", "right_90"), 8: tuple(CUBE_GOALS)}
 #: The camera that shows the task (camera 0): in front of the thumb, above the palm.
 CAMERA = "cube"
 _CAMERA_POS = (0.15, -0.36, 0.37)
@@ -193,7 +192,7 @@ class CubeReorientation(PDDMTask):
     @property
     def goal_rpy(self) -> np.ndarray:
         """The current goal's roll, pitch, yaw (rad), shape ``[3]``."""
-        return np.array(GOALS[self.goal_name])
+        return np.array(CUBE_GOALS[self.goal_name])
 
     def sample_episode(self, physics) -> None:
         """Draw the goal, put the hand and the cube in place and let the cube settle."""
