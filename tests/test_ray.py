@@ -165,13 +165,17 @@ def test_a_joblib_multirun_runs_its_jobs_in_parallel(tmp_path):
         "profile=tiny",
         f"runs_root={tmp_path}",
         "seed=0,1",
+        # Long enough (about 5 s a job) that the workers' start-up skew (about 1 s on CI's
+        # 2 cores) cannot let one worker finish a job before the other starts: with 2
+        # iterations a job took 0.9 s and a CI run saw them one after the other.
+        "iterations=20",
         env=marked_env(),
     )
     (sweep,) = (tmp_path / "multirun").iterdir()
     jobs = sorted(path for path in sweep.iterdir() if path.is_dir())
     assert [path.name for path in jobs] == ["0", "1"]
     for job in jobs:
-        assert [int(row["iteration"]) for row in read_metrics(job)] == [1, 2]
+        assert [int(row["iteration"]) for row in read_metrics(job)] == list(range(1, 21))
     # Each job writes its config when it starts and its metrics when it ends: they overlap.
     starts = [(job / "config.yaml").stat().st_mtime for job in jobs]
     ends = [(job / "metrics.csv").stat().st_mtime for job in jobs]
