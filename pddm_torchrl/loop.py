@@ -307,8 +307,8 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
     (e.g. baoding's rotation and turn90/turn180 success, the original code's score), taken
     over the episode's observations from its first one on and averaged over the episodes
     (``docs/tasks.md``). Where ``reward.episode_goal`` names each episode's goal (the cube),
-    ``episodes/<goal>``, ``success_rate/<goal>`` and ``drop_rate/<goal>`` give the episodes of
-    each goal met in the batch, in goal-name order.
+    ``episodes/<goal>``, ``success_rate/<goal>``, ``drop_rate/<goal>`` and ``<measure>/<goal>``
+    give the episodes of each goal met in the batch, in goal-name order.
 
     Examples:
         >>> import torch
@@ -329,6 +329,8 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         >>> metrics = episode_metrics(batch, CubeReward())
         >>> metrics["success_rate"], metrics["success_rate/left_90"], metrics["episodes/right_45"]
         (0.5, 1.0, 1)
+        >>> metrics["goal_reached/left_90"], metrics["goal_reached/right_45"]
+        (1.0, 0.0)
     """
     trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
     mask = trajectories["collector", "mask"]
@@ -367,6 +369,8 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         metrics[f"episodes/{goal}"] = len(episodes)
         metrics[f"success_rate/{goal}"] = sum(successes[i] for i in episodes) / len(episodes)
         metrics[f"drop_rate/{goal}"] = sum(drops[i] for i in episodes) / len(episodes)
+        for name in names:
+            metrics[f"{name}/{goal}"] = sum(measures[i][name] for i in episodes) / len(episodes)
     return metrics
 
 

@@ -25,11 +25,16 @@ EPISODE_PANELS = {
     "turn180": "turn180 success (share of episodes)",
     "original_score": "original code's score",
     "tracking_error": "pencil tip tracking error (m)",
+    "goal_reached": "goal reached at some step (share of episodes)",
 }
 #: Panels of a metric split by goal (``<metric>/<goal>`` columns, the cube's), one line per goal.
 GOAL_PANELS = {
     f"{prefix}{key}_by_goal": f"{label}{suffix}, by goal"
-    for key, label in (("success_rate", "success rate"), ("drop_rate", "drop rate"))
+    for key, label in (
+        ("success_rate", "success rate"),
+        ("drop_rate", "drop rate"),
+        ("goal_reached", "goal reached at some step"),
+    )
     for prefix, suffix in (("", ""), ("eval_", ", evaluation"))
 }
 #: The metrics that can be plotted, with their axis labels: the collected episodes', their
@@ -46,7 +51,7 @@ DEFAULT_PANELS = ("episode_reward", "success_rate")
 #: Panels of shares of episodes, drawn on a fixed 0-1 axis.
 SHARES = {
     prefix + key
-    for key in ("success_rate", "drop_rate", "turn90", "turn180")
+    for key in ("success_rate", "drop_rate", "turn90", "turn180", "goal_reached")
     for prefix in ("", "eval_")
 } | set(GOAL_PANELS)
 #: The folder of the recipes the summary's commands run.

@@ -655,6 +655,39 @@ class CubeReward(TaskReward):
         error = self.orientation_error(next_observation)
         return (error < self.success_threshold) & ~self.dropped(next_observation)
 
+    def episode_measures(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict[str, float]:
+        """``original_score`` (see :class:`TaskReward`) and whether the goal was ever reached.
+
+        - ``"goal_reached"``: ``1.0`` if any observation of the episode met the per-step
+          :meth:`success` rule (within the band, before any drop), else ``0.0``. An episode
+          that reached its goal and then lost it (a drop, or a cube turned on past the band)
+          counts here but not in the episode's success, which asks for the last step.
+
+        Args:
+            next_observations (Tensor): shape ``[T, 43]``, ``T >= 1``.
+            terminated (Tensor): bool, shape ``[T]`` or ``[T, 1]``.
+
+        Returns:
+            dict[str, float]: ``original_score`` and ``goal_reached``.
+
+        Examples:
+            >>> import torch
+            >>> observations = torch.zeros(3, 43)
+            >>> observations[:, 26] = torch.tensor([0.24, 0.24, 0.03])  # dropped at the end
+            >>> observations[:, 42] = 1.0  # the goal: yaw 1 rad,
+            >>> observations[:, 29] = torch.tensor([0.0, 1.0, 1.0])  # reached at step 2
+            >>> terminated = torch.tensor([False, False, True])
+            >>> CubeReward().episode_measures(observations, terminated)["goal_reached"]
+            1.0
+        """
+        terminated = self._episode_terminated(next_observations, terminated)
+        return {
+            **super().episode_measures(next_observations, terminated),
+            "goal_reached": float(self.success(next_observations).any()),
+        }
+
     def episode_goal(self, next_observations: torch.Tensor) -> str:
         """The name in :data:`CUBE_GOALS` of the episode's ``goal_rpy`` (its first step's);
         a goal not among them is named by its angles in degrees, e.g. ``"rpy(30,0,0)"``.

@@ -185,11 +185,11 @@ def cube_episode(goal: str, yaw: float, heights: list[float]) -> TensorDict:
     )
 
 
-def test_episode_metrics_split_success_and_drops_by_goal():
+def test_episode_metrics_split_success_drops_and_measures_by_goal():
     episodes = [
-        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.24]),  # reached
-        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.10]),  # dropped at the goal
-        cube_episode("down_45", yaw=0.0, heights=[0.24, 0.24, 0.24]),  # missed
+        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.24]),  # reached and held
+        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.10]),  # reached, then dropped
+        cube_episode("down_45", yaw=0.0, heights=[0.24, 0.24, 0.24]),  # missed, pi/4 away
     ]
     batch = torch.cat(episodes)
     batch["collector", "traj_ids"] = torch.tensor([0, 0, 1, 1, 2, 2, 2])
@@ -203,7 +203,12 @@ def test_episode_metrics_split_success_and_drops_by_goal():
         "episodes/left_90": 2,
         "success_rate/left_90": 0.5,
         "drop_rate/left_90": 0.5,
+        "goal_reached/down_45": 0.0,
+        "goal_reached/left_90": 1.0,
+        "original_score/down_45": pytest.approx(-torch.pi / 4),
+        "original_score/left_90": 0.0,
     }
+    assert metrics["goal_reached"] == pytest.approx(2 / 3)
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path):

@@ -131,7 +131,20 @@ def test_cube_original_score():
     observations[:, 27] = torch.tensor([0.4, 0.4, 0.0])  # cube roll
     # errors ||(0.4, 0, -0.3)|| = 0.5, 0.5, then 0.3; fewer than 5 steps: all of them
     measures = CubeReward().episode_measures(observations, no_drop(3))
-    assert measures == {"original_score": pytest.approx(-(0.5 + 0.5 + 0.3) / 3, abs=1e-5)}
+    assert measures["original_score"] == pytest.approx(-(0.5 + 0.5 + 0.3) / 3, abs=1e-5)
+    assert measures["goal_reached"] == 0.0  # 0.3 rad at best: outside the 0.25 rad band
+
+
+def test_cube_goal_reached_counts_a_goal_held_once_but_not_a_drop_at_it():
+    observations = torch.zeros(4, 43)
+    observations[:, 26] = torch.tensor([0.24, 0.24, 0.24, 0.03])  # dropped at the last step
+    observations[:, 42] = 1.0  # goal yaw
+    reward = CubeReward()
+    observations[:, 29] = torch.tensor([0.0, 1.0, 0.2, 1.0])  # within the band at step 2 only
+    terminated = torch.tensor([False, False, False, True])
+    assert reward.episode_measures(observations, terminated)["goal_reached"] == 1.0
+    observations[:, 29] = torch.tensor([0.0, 0.2, 0.4, 1.0])  # at the goal only as it drops
+    assert reward.episode_measures(observations, terminated)["goal_reached"] == 0.0
 
 
 def test_handwriting_measures_are_the_means_of_its_success_rule():

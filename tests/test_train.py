@@ -34,8 +34,15 @@ def test_tiny_training_run_writes_checkpoint_and_metrics(task, tmp_path):
     assert [int(row["iteration"]) for row in rows] == [1, 2]
     assert int(rows[-1]["env_steps"]) > int(rows[0]["env_steps"])
     assert all(row["train_loss"] not in ("", "nan") for row in rows)
-    by_goal = [key for key in rows[0] if key.startswith("success_rate/")]
-    assert bool(by_goal) == task.startswith("cube")  # the cube's goals are named
+    goals = {key.split("/")[1] for key in rows[0] if key.startswith("success_rate/")}
+    assert bool(goals) == task.startswith("cube")  # the cube's goals are named
+    assert {key.split("/")[1] for key in rows[0] if key.startswith("goal_reached/")} == goals
+    if goals:  # the README's by-goal plot of a cube run
+        panels = ["success_rate_by_goal", "goal_reached_by_goal", "drop_rate_by_goal"]
+        out = tmp_path / "by_goal.png"
+        plot = [sys.executable, "recipes/plot.py", str(run_dir), "--panels", *panels]
+        subprocess.run([*plot, "--out", str(out)], cwd=ROOT, check=True, timeout=120)
+        assert out.read_bytes()[:4] == b"\x89PNG"
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=False)
     assert state["iteration"] == 2
     assert (run_dir / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
