@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.data import Bounded
 
-from pddm_torchrl.loop import ENV_BATCHES, PLANNERS, compute_dtype
+from pddm_torchrl.loop import ENV_BATCHES, PLANNERS, compute_dtype, make_augmentation
 from pddm_torchrl.policies import RandomWalkPolicy
 from pddm_torchrl.validation import check_choice, check_in_interval, check_positive_int
 
@@ -284,6 +284,8 @@ def _validate_model(cfg: DictConfig) -> None:
         )
     if "fit_dtype" in model:
         compute_dtype("model.fit_dtype", model.fit_dtype)
+    if "augment" in model:
+        make_augmentation(model.augment, cfg.task.name)
     if model.get("fit", True):  # the simulator fits nothing
         _integer(cfg, "model.epochs")
         _integer(cfg, "model.batch_size")

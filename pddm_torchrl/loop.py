@@ -135,15 +135,41 @@ def make_agent(
     return reward, model, planner
 
 
-def make_augmentation(name: str | None):
-    """The fit-time data augmentation named in ``model.augment`` (``None`` or ``swap_balls``)."""
+#: The fit-time augmentations ``model.augment`` may name, with the task each belongs to.
+AUGMENTATION_TASKS = {"swap_balls": "baoding", "cube_turns_z": "cube", "cube_turns_zx": "cube"}
+
+
+def make_augmentation(name: str | None, task: str):
+    """The fit-time data augmentation named in ``model.augment`` for ``task``.
+
+    ``None``: none; ``"swap_balls"`` (baoding): the ball swap; ``"cube_turns_z"`` (cube): quarter
+    turns of the cube's frame about its ``z`` axis, the 2 goals' axis; ``"cube_turns_zx"``
+    (cube): about ``z`` or ``x``, the 8 goals' axes. Each doubles the fitted rows
+    (:class:`~pddm_torchrl.models.SymmetryAugmentation`).
+
+    Raises:
+        ValueError: for another name, or one that belongs to another task; the message lists
+            the accepted names.
+
+    Examples:
+        >>> make_augmentation("cube_turns_z", "cube").observation_maps[0].keywords["turn"]
+        tensor([0.7071, 0.0000, 0.0000, 0.7071])
+    """
     if name is None:
         return None
-    if name != "swap_balls":
-        raise ValueError(f"model.augment must be null or 'swap_balls', got {name!r}.")
+    accepted = sorted(key for key, owner in AUGMENTATION_TASKS.items() if owner == task)
+    if AUGMENTATION_TASKS.get(name) != task:
+        choices = f"null or one of {accepted}" if accepted else "null"
+        raise ValueError(f"model.augment must be {choices} for task {task!r}, got {name!r}.")
     from pddm_torchrl.tasks.baoding import swap_balls
+    from pddm_torchrl.tasks.cube import QUARTER_TURNS, turn_cube_frame
 
-    return SymmetryAugmentation(swap_balls)
+    turns = {"cube_turns_z": ("z+90", "z-90"), "cube_turns_zx": ("z+90", "z-90", "x+90", "x-90")}
+    if name == "swap_balls":
+        return SymmetryAugmentation(swap_balls)
+    return SymmetryAugmentation(
+        *(functools.partial(turn_cube_frame, turn=QUARTER_TURNS[turn]) for turn in turns[name])
+    )
 
 
 def make_buffer(capacity: int) -> TensorDictReplayBuffer:

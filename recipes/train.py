@@ -89,7 +89,7 @@ def main(cfg: DictConfig) -> None:
             warm_start=cfg.model.warm_start,
             optimizer=optimizer,
             validation_fraction=cfg.model.validation_fraction,
-            augment=make_augmentation(cfg.model.augment),
+            augment=make_augmentation(cfg.model.augment, task),
             compute_dtype=compute_dtype("model.fit_dtype", cfg.model.fit_dtype),
         )
     # line 2: initialize an empty dataset D.

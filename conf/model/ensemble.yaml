@@ -10,4 +10,4 @@ lr: 1.0e-3
 fit_dtype: null            # null (float32) or bfloat16 (autocast matmuls, float32 weights)
 warm_start: false           # the paper retrains from scratch each iteration (its ablation: little difference)
 validation_fraction: 0.1
-augment: ${oc.select:task.augment,null}  # null or swap_balls (baoding symmetry augmentation; on in task/baoding.yaml)
+augment: ${oc.select:task.augment,null}  # null; baoding: swap_balls (on in task/baoding.yaml); cube: cube_turns_z or cube_turns_zx (pddm_torchrl.loop.make_augmentation)

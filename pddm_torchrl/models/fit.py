@@ -20,15 +20,21 @@ _warned_non_finite = False
 
 
 class SymmetryAugmentation:
-    """An ``augment`` hook for :func:`fit` that adds the mirror image of every transition.
+    """An ``augment`` hook for :func:`fit` that adds a symmetric image of every transition.
 
-    Returns the rows followed by the same rows with ``observation_map`` applied to the
-    observation and to the next observation (actions unchanged), so the data doubles. The
-    baoding task's ball swap is such a map: swapping the two balls is a symmetry of the
-    dynamics.
+    Returns the rows followed by their images: each row's observation and next observation
+    mapped by one of ``observation_maps`` (drawn uniformly per row, the same map for both;
+    actions unchanged), so the data doubles. Each map must be a symmetry of the dynamics: the
+    baoding task's ball swap (two identical balls relabelled), or a quarter turn of the cube's
+    own frame (:func:`~pddm_torchrl.tasks.cube.turn_cube_frame`).
 
     Args:
-        observation_map (callable): ``[*B, D] -> [*B, D]``, a symmetry of the dynamics.
+        *observation_maps (callable): ``[*B, D] -> [*B, D]``, symmetries of the dynamics; at
+            least one.
+
+    Keyword Args:
+        generator (torch.Generator, optional): the source of each row's map. Defaults to the
+            global RNG.
         observation_key (NestedKey): defaults to ``"observation"``.
         next_observation_key (NestedKey): defaults to ``("next", "observation")``.
 
@@ -46,18 +52,30 @@ class SymmetryAugmentation:
 
     def __init__(
         self,
-        observation_map: Callable[[torch.Tensor], torch.Tensor],
+        *observation_maps: Callable[[torch.Tensor], torch.Tensor],
+        generator: torch.Generator | None = None,
         observation_key: NestedKey = "observation",
         next_observation_key: NestedKey = ("next", "observation"),
     ):
-        self.observation_map = observation_map
+        if not observation_maps:
+            raise ValueError("SymmetryAugmentation needs at least one observation map.")
+        self.observation_maps = observation_maps
+        self.generator = generator
         self.keys = (observation_key, next_observation_key)
 
     def __call__(self, rows: TensorDictBase) -> TensorDictBase:
-        mirrored = rows.clone(recurse=False)
+        images = rows.clone(recurse=False)
+        choice = torch.randint(
+            len(self.observation_maps), rows.batch_size, generator=self.generator
+        )
         for key in self.keys:
-            mirrored.set(key, self.observation_map(rows.get(key)))
-        return torch.cat([rows, mirrored], dim=0)
+            value = rows.get(key)
+            image = value.clone()
+            for index, observation_map in enumerate(self.observation_maps):
+                chosen = choice == index
+                image[chosen] = observation_map(value[chosen])
+            images.set(key, image)
+        return torch.cat([rows, images], dim=0)
 
 
 def make_optimizer(module: nn.Module, lr: float = 1e-3) -> torch.optim.Adam:

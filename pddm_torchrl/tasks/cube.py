@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from dm_control.rl import control
 
-from pddm_torchrl.rewards import CUBE_GOALS, CubeReward, quaternion_to_rpy
+from pddm_torchrl.rewards import CUBE_GOALS, CUBE_LAYOUT, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks.adroit import (
     HAND_JOINTS,
     MAX_JOINT_SPEED,
@@ -147,6 +147,70 @@ def yaw_quaternion(yaw: float) -> np.ndarray:
         array([0., 0., 0., 1.])
     """
     return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
+
+
+def quaternion_product(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """The Hamilton product ``first (x) second`` of quaternions ``(w, x, y, z)``, broadcast.
+
+    Examples:
+        >>> import torch
+        >>> quarter = torch.tensor([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+        >>> quaternion_product(quarter, quarter).round(decimals=4)  # a half turn about z
+        tensor([0., 0., 0., 1.])
+    """
+    w1, v1 = first[..., :1], first[..., 1:]
+    w2, v2 = second[..., :1], second[..., 1:]
+    w = w1 * w2 - (v1 * v2).sum(-1, keepdim=True)
+    v1, v2 = torch.broadcast_tensors(v1, v2)
+    v = w1 * v2 + w2 * v1 + torch.linalg.cross(v1, v2)
+    return torch.cat([w, v], dim=-1)
+
+
+#: The quarter turns of the cube's own frame about its ``z`` axis and about its ``x`` axis
+#: (unit quaternions ``(w, x, y, z)``), by name.
+_HALF_SQRT2 = math.sqrt(0.5)
+QUARTER_TURNS = {
+    "z+90": torch.tensor([_HALF_SQRT2, 0.0, 0.0, _HALF_SQRT2]),
+    "z-90": torch.tensor([_HALF_SQRT2, 0.0, 0.0, -_HALF_SQRT2]),
+    "x+90": torch.tensor([_HALF_SQRT2, _HALF_SQRT2, 0.0, 0.0]),
+    "x-90": torch.tensor([_HALF_SQRT2, -_HALF_SQRT2, 0.0, 0.0]),
+}
+
+
+def turn_cube_frame(observation: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
+    """Relabel the cube's faces: the same physical state with the cube's frame turned by ``turn``.
+
+    The cube is a uniform box, so a rotation of its own frame that maps the box onto itself (a
+    quarter turn about one of its axes, :data:`QUARTER_TURNS`) changes how the state is
+    written, not what happens next: applied to both observations of a transition, it gives an
+    equally valid transition. The quaternion ``q`` becomes ``q (x) turn`` and the ``rpy``
+    angles are recomputed from it; the hand, the cube's centre, its world-frame velocities and
+    the goal are unchanged. A cube resting near the identity orientation so reads as one
+    resting near the goals a quarter turn away: every episode's start becomes data for the
+    poses the goals need (``docs/tasks.md``, "Augmentation").
+
+    Args:
+        observation (Tensor): cube observations, shape ``[*B, 43]``.
+        turn (Tensor): a unit quaternion, shape ``[4]`` or ``[*B, 4]``.
+
+    Returns:
+        Tensor: shape ``[*B, 43]``.
+
+    Examples:
+        >>> import torch
+        >>> from pddm_torchrl.rewards import CUBE_LAYOUT
+        >>> observation = torch.zeros(43)
+        >>> observation[CUBE_LAYOUT.slice("cube_quaternion")] = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        >>> turned = turn_cube_frame(observation, QUARTER_TURNS["z+90"])
+        >>> turned[CUBE_LAYOUT.slice("cube_rpy")]  # reads as turned left by 90 degrees
+        tensor([0.0000, 0.0000, 1.5708])
+    """
+    CUBE_LAYOUT.check(observation)
+    quaternion = quaternion_product(CUBE_LAYOUT.get(observation, "cube_quaternion"), turn)
+    turned = observation.clone()
+    turned[..., CUBE_LAYOUT.slice("cube_quaternion")] = quaternion
+    turned[..., CUBE_LAYOUT.slice("cube_rpy")] = quaternion_to_rpy(quaternion)
+    return turned
 
 
 class CubeReorientation(PDDMTask):
