@@ -207,3 +207,57 @@ def test_camera_0_shows_the_cube(env):
     on_cube = np.isin(segmentation[..., 0], cube_geoms)
     assert env.physics.model.id2name(0, "camera") == cube.CAMERA
     assert on_cube.mean() > 0.05
+
+
+# ---- quarter turns of the cube's frame: a symmetry of the dynamics ----
+
+
+def observe(env) -> torch.Tensor:
+    return torch.as_tensor(env.task.flat_observation(env.physics))
+
+
+def test_four_quarter_turns_of_the_cube_frame_give_back_the_orientation(env):
+    env.reset()
+    observation = observe(env)
+    for name, turn in cube.QUARTER_TURNS.items():
+        once = cube.turn_cube_frame(observation, turn.double())
+        turned = observation
+        for _ in range(4):
+            turned = cube.turn_cube_frame(turned, turn.double())
+        # four quarter turns are one full turn: the quaternion's sign flips, nothing else
+        torch.testing.assert_close(turned[:30], observation[:30], atol=1e-6, rtol=0, msg=name)
+        torch.testing.assert_close(turned[30:34], -observation[30:34], atol=1e-6, rtol=0)
+        torch.testing.assert_close(turned[34:], observation[34:], atol=0, rtol=0)
+        # one turn moves the orientation and nothing else
+        assert (once[27:34] - observation[27:34]).abs().max() > 0.5, name
+        torch.testing.assert_close(once[:27], observation[:27], atol=0, rtol=0)
+        torch.testing.assert_close(once[34:], observation[34:], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["z-90", "x+90"])
+def test_a_quarter_turn_of_the_cube_frame_is_a_symmetry_of_its_dynamics(name):
+    # Two copies of one episode; in the second the cube's frame is turned before the last
+    # step. Its next observation is then the first copy's, turned, as the augmentation assumes.
+    plain, turned = cube.load(num_goals=8, random=4), cube.load(num_goals=8, random=4)
+    plain.reset(), turned.reset()
+    actions = np.random.default_rng(0).uniform(-0.4, 0.4, size=(6, 24))
+    for action in actions[:-1]:
+        plain.step(action), turned.step(action)
+    turn = cube.QUARTER_TURNS[name].double()
+    physics = turned.physics
+    quaternion, angular_velocity, inverse = np.empty(4), np.empty(3), np.empty(4)
+    mujoco.mju_mulQuat(quaternion, physics.named.data.qpos["cube"][3:], turn.numpy())
+    mujoco.mju_negQuat(inverse, turn.numpy())  # qvel's angular part is in the cube's frame
+    mujoco.mju_rotVecQuat(angular_velocity, physics.named.data.qvel["cube"][3:], inverse)
+    physics.named.data.qpos["cube"][3:] = quaternion
+    physics.named.data.qvel["cube"][3:] = angular_velocity
+    physics.forward()
+    torch.testing.assert_close(
+        observe(turned), cube.turn_cube_frame(observe(plain), turn), atol=1e-6, rtol=0
+    )
+    before = observe(plain)
+    plain.step(actions[-1]), turned.step(actions[-1])
+    assert (observe(plain) - before)[27:30].abs().max() > 0.01  # the cube moved
+    torch.testing.assert_close(
+        observe(turned), cube.turn_cube_frame(observe(plain), turn), atol=1e-6, rtol=0
+    )

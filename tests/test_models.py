@@ -617,6 +617,29 @@ def test_symmetry_augmentation_maps_both_observations():
     torch.testing.assert_close(augmented["action"][4:], rows["action"])
 
 
+def test_symmetry_augmentation_gives_each_row_one_map_for_both_observations():
+    rows = transitions(linear_system(), 200)
+    maps = (torch.neg, lambda obs: obs.flip(-1))
+    augmented = SymmetryAugmentation(*maps, generator=torch.Generator().manual_seed(0))(rows)
+    assert augmented.shape == (400,)
+    images = augmented[200:]
+    chosen = []
+    for row, image in zip(rows.unbind(0), images.unbind(0), strict=True):
+        matches = [
+            index
+            for index, observation_map in enumerate(maps)
+            if torch.equal(image["observation"], observation_map(row["observation"]))
+            and torch.equal(
+                image["next", "observation"], observation_map(row["next", "observation"])
+            )
+        ]
+        assert len(matches) == 1
+        chosen.append(matches[0])
+    assert 60 < sum(chosen) < 140  # both maps are drawn, about equally often
+    with pytest.raises(ValueError, match="at least one observation map"):
+        SymmetryAugmentation()
+
+
 def test_learned_variance():
     rows = transitions(nonlinear_system, 1000)
     rows["next", "observation"] += 0.05 * torch.randn_like(rows["observation"])

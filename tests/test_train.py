@@ -142,6 +142,8 @@ def test_a_resumed_run_repeats_the_metrics_of_an_uninterrupted_one(tmp_path):
         (["+task=valve", "planner.horizon=-1"], "planner.horizon must be a positive integer"),
         (["+task=valve", "planner=annealing"], "annealing"),
         (["+task=valve", "model.fit_dtype=int8"], "model.fit_dtype must be one of"),
+        (["+task=valve", "model.augment=cube_turns_z"], "model.augment must be null for task"),
+        (["+task=cube", "model.augment=swap_balls"], r"null or one of \['cube_turns_z', 'cube_t"),
         (["+task=pen"], "pen"),
         ([], "No task selected: add \\+task=<name>"),
         (["+task=valve", "num_envs=3"], "multiple of num_envs"),
