@@ -166,9 +166,9 @@ def quaternion_product(first: torch.Tensor, second: torch.Tensor) -> torch.Tenso
     return torch.cat([w, v], dim=-1)
 
 
+_HALF_SQRT2 = math.sqrt(0.5)
 #: The quarter turns of the cube's own frame about its ``z`` axis and about its ``x`` axis
 #: (unit quaternions ``(w, x, y, z)``), by name.
-_HALF_SQRT2 = math.sqrt(0.5)
 QUARTER_TURNS = {
     "z+90": torch.tensor([_HALF_SQRT2, 0.0, 0.0, _HALF_SQRT2]),
     "z-90": torch.tensor([_HALF_SQRT2, 0.0, 0.0, -_HALF_SQRT2]),
