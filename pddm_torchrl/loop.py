@@ -135,8 +135,13 @@ def make_agent(
     return reward, model, planner
 
 
-#: The fit-time augmentations ``model.augment`` may name, with the task each belongs to.
-AUGMENTATION_TASKS = {"swap_balls": "baoding", "cube_turns_z": "cube", "cube_turns_zx": "cube"}
+#: The fit-time augmentations ``model.augment`` may name: the task each belongs to and the
+#: symmetries it draws from (baoding's ball swap; :data:`~pddm_torchrl.tasks.cube.QUARTER_TURNS`).
+AUGMENTATIONS = {
+    "swap_balls": ("baoding", ("swap_balls",)),
+    "cube_turns_z": ("cube", ("z+90", "z-90")),
+    "cube_turns_zx": ("cube", ("z+90", "z-90", "x+90", "x-90")),
+}
 
 
 def make_augmentation(name: str | None, task: str):
@@ -157,19 +162,16 @@ def make_augmentation(name: str | None, task: str):
     """
     if name is None:
         return None
-    accepted = sorted(key for key, owner in AUGMENTATION_TASKS.items() if owner == task)
-    if AUGMENTATION_TASKS.get(name) != task:
+    accepted = sorted(key for key, (owner, _) in AUGMENTATIONS.items() if owner == task)
+    if name not in accepted:
         choices = f"null or one of {accepted}" if accepted else "null"
         raise ValueError(f"model.augment must be {choices} for task {task!r}, got {name!r}.")
-    from pddm_torchrl.tasks.baoding import swap_balls
-    from pddm_torchrl.tasks.cube import QUARTER_TURNS, turn_cube_frame
+    from pddm_torchrl.tasks import baoding, cube
 
-    turns = {"cube_turns_z": ("z+90", "z-90"), "cube_turns_zx": ("z+90", "z-90", "x+90", "x-90")}
-    if name == "swap_balls":
-        return SymmetryAugmentation(swap_balls)
-    return SymmetryAugmentation(
-        *(functools.partial(turn_cube_frame, turn=QUARTER_TURNS[turn]) for turn in turns[name])
-    )
+    symmetries = {"swap_balls": baoding.swap_balls}
+    for turn, quaternion in cube.QUARTER_TURNS.items():
+        symmetries[turn] = functools.partial(cube.turn_cube_frame, turn=quaternion)
+    return SymmetryAugmentation(*(symmetries[symmetry] for symmetry in AUGMENTATIONS[name][1]))
 
 
 def make_buffer(capacity: int) -> TensorDictReplayBuffer:

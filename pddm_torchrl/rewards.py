@@ -682,9 +682,8 @@ class CubeReward(TaskReward):
             >>> CubeReward().episode_measures(observations, terminated)["goal_reached"]
             1.0
         """
-        terminated = self._episode_terminated(next_observations, terminated)
         return {
-            **super().episode_measures(next_observations, terminated),
+            **super().episode_measures(next_observations, terminated),  # checks the inputs
             "goal_reached": float(self.success(next_observations).any()),
         }
 

@@ -620,7 +620,7 @@ def test_symmetry_augmentation_maps_both_observations():
 def test_symmetry_augmentation_gives_each_row_one_map_for_both_observations():
     rows = transitions(linear_system(), 200)
     maps = (torch.neg, lambda obs: obs.flip(-1))
-    augmented = SymmetryAugmentation(*maps, generator=torch.Generator().manual_seed(0))(rows)
+    augmented = SymmetryAugmentation(*maps)(rows)
     assert augmented.shape == (400,)
     images = augmented[200:]
     chosen = []

@@ -23,8 +23,9 @@ class SymmetryAugmentation:
     """An ``augment`` hook for :func:`fit` that adds a symmetric image of every transition.
 
     Returns the rows followed by their images: each row's observation and next observation
-    mapped by one of ``observation_maps`` (drawn uniformly per row, the same map for both;
-    actions unchanged), so the data doubles. Each map must be a symmetry of the dynamics: the
+    mapped by one of ``observation_maps`` (the same map for both; actions unchanged), the maps
+    taken in turn over the rows, which :func:`fit` passes in random order, so the data
+    doubles and no random number is drawn. Each map must be a symmetry of the dynamics: the
     baoding task's ball swap (two identical balls relabelled), or a quarter turn of the cube's
     own frame (:func:`~pddm_torchrl.tasks.cube.turn_cube_frame`).
 
@@ -33,8 +34,6 @@ class SymmetryAugmentation:
             least one.
 
     Keyword Args:
-        generator (torch.Generator, optional): the source of each row's map. Defaults to the
-            global RNG.
         observation_key (NestedKey): defaults to ``"observation"``.
         next_observation_key (NestedKey): defaults to ``("next", "observation")``.
 
@@ -53,21 +52,17 @@ class SymmetryAugmentation:
     def __init__(
         self,
         *observation_maps: Callable[[torch.Tensor], torch.Tensor],
-        generator: torch.Generator | None = None,
         observation_key: NestedKey = "observation",
         next_observation_key: NestedKey = ("next", "observation"),
     ):
         if not observation_maps:
             raise ValueError("SymmetryAugmentation needs at least one observation map.")
         self.observation_maps = observation_maps
-        self.generator = generator
         self.keys = (observation_key, next_observation_key)
 
     def __call__(self, rows: TensorDictBase) -> TensorDictBase:
         images = rows.clone(recurse=False)
-        choice = torch.randint(
-            len(self.observation_maps), rows.batch_size, generator=self.generator
-        )
+        choice = torch.arange(rows.shape[0]) % len(self.observation_maps)
         for key in self.keys:
             value = rows.get(key)
             image = value.clone()
