@@ -71,7 +71,7 @@ def main() -> None:
     model_cfg = OmegaConf.create(
         {"ensemble_size": BAODING["E"], "hidden_sizes": [500, 500], "learn_variance": False}
     )
-    model = make_model(model_cfg, 40, 24)
+    model = make_model(model_cfg, "baoding", 40, 24)
     planner_cfg = OmegaConf.create(
         {
             "name": "mppi",

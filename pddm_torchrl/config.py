@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.data import Bounded
 
-from pddm_torchrl.loop import ENV_BATCHES, PLANNERS, compute_dtype, make_augmentation
+from pddm_torchrl.loop import ENV_BATCHES, PLANNERS, compute_dtype, make_augmentation, make_frame
 from pddm_torchrl.policies import RandomWalkPolicy
 from pddm_torchrl.validation import check_choice, check_in_interval, check_positive_int
 
@@ -286,6 +286,14 @@ def _validate_model(cfg: DictConfig) -> None:
         compute_dtype("model.fit_dtype", model.fit_dtype)
     if "augment" in model:
         make_augmentation(model.augment, cfg.task.name)
+    if "frame" in model:
+        make_frame(model.frame, cfg.task.name)
+        if model.frame is not None and model.get("augment") is not None:
+            raise ValueError(
+                f"model.augment={model.augment} adds nothing to model.frame={model.frame}: in "
+                "the cube's face frame every quarter turn of a state is the state itself. Set "
+                "model.augment=null."
+            )
     if model.get("fit", True):  # the simulator fits nothing
         _integer(cfg, "model.epochs")
         _integer(cfg, "model.batch_size")

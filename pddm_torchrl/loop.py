@@ -74,15 +74,52 @@ def _make_one_env(task: str, options: dict, rollout_length: int, env_transform=N
     return env if env_transform is None else env.append_transform(env_transform())
 
 
-def make_model(cfg: DictConfig, observation_dim: int, action_dim: int) -> EnsembleDynamics:
-    """The ensemble of ``cfg.model`` for the given sizes."""
+def make_model(
+    cfg: DictConfig, task: str, observation_dim: int, action_dim: int
+) -> EnsembleDynamics:
+    """The ensemble of ``cfg.model`` for ``task`` and the given sizes."""
     return EnsembleDynamics(
         observation_dim,
         action_dim,
         ensemble_size=cfg.ensemble_size,
         hidden_sizes=tuple(cfg.hidden_sizes),
         learn_variance=cfg.learn_variance,
+        frame=make_frame(cfg.get("frame"), task),
     )
+
+
+#: The frames ``model.frame`` may name, with the task each belongs to.
+FRAMES = {"cube_faces": "cube"}
+
+
+def make_frame(name: str | None, task: str):
+    """The :class:`~pddm_torchrl.models.ensemble.ObservationFrame` named in ``model.frame`` for
+    ``task``: ``None``, or ``"cube_faces"`` (cube): every state written in the frame of the
+    cube's nearest face (:class:`~pddm_torchrl.tasks.cube.CubeFaceFrame`).
+
+    Raises:
+        ValueError: for another name, or one that belongs to another task; the message lists
+            the accepted names.
+
+    Examples:
+        >>> type(make_frame("cube_faces", "cube")).__name__
+        'CubeFaceFrame'
+    """
+    if name is None:
+        return None
+    check_task_choice("model.frame", name, task, FRAMES)
+    from pddm_torchrl.tasks import cube
+
+    return cube.CubeFaceFrame()
+
+
+def check_task_choice(key: str, name: str, task: str, owners: dict[str, str]) -> None:
+    """Raise a ``ValueError`` naming ``key`` and the accepted values unless ``name`` is one of
+    ``owners`` (value name -> the task it belongs to) that belongs to ``task``."""
+    accepted = sorted(entry for entry, owner in owners.items() if owner == task)
+    if name not in accepted:
+        choices = f"null or one of {accepted}" if accepted else "null"
+        raise ValueError(f"{key} must be {choices} for task {task!r}, got {name!r}.")
 
 
 def make_planner(
@@ -129,7 +166,7 @@ def make_agent(
         )
     else:
         observation_dim = probe.observation_spec["observation"].shape[-1]
-        model = make_model(cfg.model, observation_dim, probe.action_spec.shape[-1])
+        model = make_model(cfg.model, task, observation_dim, probe.action_spec.shape[-1])
     planner = make_planner(planner_cfg, model, reward, probe.action_spec)
     probe.close()
     return reward, model, planner
@@ -162,10 +199,8 @@ def make_augmentation(name: str | None, task: str):
     """
     if name is None:
         return None
-    accepted = sorted(key for key, (owner, _) in AUGMENTATIONS.items() if owner == task)
-    if name not in accepted:
-        choices = f"null or one of {accepted}" if accepted else "null"
-        raise ValueError(f"model.augment must be {choices} for task {task!r}, got {name!r}.")
+    owners = {entry: owner for entry, (owner, _) in AUGMENTATIONS.items()}
+    check_task_choice("model.augment", name, task, owners)
     from pddm_torchrl.tasks import baoding, cube
 
     symmetries = {"swap_balls": baoding.swap_balls}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
@@ -184,15 +185,33 @@ def _shape(tensor: torch.Tensor) -> tuple[int, ...]:
     return tuple(tensor.shape)
 
 
+class ObservationFrame(Protocol):
+    """How an :class:`EnsembleDynamics` may write its states: a frame chosen from each state in
+    which a symmetry of the dynamics holds by construction (e.g.
+    :class:`~pddm_torchrl.tasks.cube.CubeFaceFrame`). ``frame`` is whatever identifies the
+    chosen frame of each state (the cube's turn, ``[*B, 4]``); it broadcasts over a leading
+    member dimension."""
+
+    def canonicalize(self, observation: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """``[*B, D]`` -> the observation in its own canonical frame ``[*B, D]``, the frame."""
+
+    def apply(self, observation: torch.Tensor, frame: Any) -> torch.Tensor:
+        """``[*B, D]`` written in ``frame`` (a next observation in the frame of its state)."""
+
+    def restore(self, observation: torch.Tensor, frame: Any) -> torch.Tensor:
+        """``[*B, D]`` written in ``frame`` -> the same observation in the world's terms."""
+
+
 class _EnsembleInterface(TensorDictModuleBase):
     """What :class:`EnsembleDynamics` and its :class:`FrozenEnsembleDynamics` share: the rank
     rule of :meth:`predict`, the shape checks and the TensorDict :meth:`forward`. Subclasses set
     ``ensemble_size``, ``observation_dim``, ``action_dim``, ``in_keys`` and ``out_keys`` and
-    implement ``_predict``."""
+    implement ``_predict``; ``frame`` (an :class:`ObservationFrame` or ``None``) wraps it."""
 
     ensemble_size: int
     observation_dim: int
     action_dim: int
+    frame: ObservationFrame | None
 
     def predict(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Next observation of every member, ``s' = s + unnormalize(f_e(norm(s), norm(a)))``.
@@ -204,6 +223,13 @@ class _EnsembleInterface(TensorDictModuleBase):
         Returns:
             Tensor: the next observation, shape ``[E, *B, D]``.
         """
+        if self.frame is None:
+            return self._predict_members(observation, action)
+        canonical, frame = self.frame.canonicalize(observation)
+        return self.frame.restore(self._predict_members(canonical, action), frame)
+
+    def _predict_members(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """:meth:`predict` in the frame the observation is written in: the rank rule."""
         if observation.ndim == action.ndim:
             return self._predict(observation.unsqueeze(0), action.unsqueeze(0))
         if observation.ndim == action.ndim + 1:
@@ -327,6 +353,7 @@ class FrozenEnsembleDynamics(_EnsembleInterface):
         self.observation_dim = dim = model.observation_dim
         self.action_dim = model.action_dim
         self.in_keys, self.out_keys = list(model.in_keys), list(model.out_keys)
+        self.frame = model.frame
         scales = [model.observation_normalizer.scale, model.action_normalizer.scale]
         delta = model.delta_normalizer
         linears = model.network.linears
@@ -408,6 +435,13 @@ class EnsembleDynamics(_EnsembleInterface):
         observation_key (NestedKey): input observation entry. Defaults to ``"observation"``.
         action_key (NestedKey): input action entry. Defaults to ``"action"``.
         next_observation_key (NestedKey): output entry. Defaults to ``("next", "observation")``.
+        frame (ObservationFrame, optional): fit and predict every transition in the frame
+            its state chooses (:class:`ObservationFrame`; the cube:
+            :class:`~pddm_torchrl.tasks.cube.CubeFaceFrame`), so that a symmetry of the
+            dynamics holds by construction: :meth:`predict` canonicalizes each state, predicts
+            there and restores the prediction; :meth:`loss` and :meth:`update_normalizers_` write
+            each next observation in its state's frame. Defaults to ``None`` (the
+            observation as it is).
 
     Examples:
         >>> import torch
@@ -433,8 +467,10 @@ class EnsembleDynamics(_EnsembleInterface):
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         next_observation_key: NestedKey = ("next", "observation"),
+        frame: ObservationFrame | None = None,
     ):
         super().__init__()
+        self.frame = frame
         self.observation_dim = check_positive_int("observation_dim", observation_dim)
         self.action_dim = check_positive_int("action_dim", action_dim)
         self.ensemble_size = check_positive_int("ensemble_size", ensemble_size)
@@ -484,9 +520,20 @@ class EnsembleDynamics(_EnsembleInterface):
             action (Tensor): shape ``[N, A]``.
             next_observation (Tensor): shape ``[N, D]``.
         """
+        observation, next_observation = self.in_frame(observation, next_observation)
         self.observation_normalizer.update_(observation)
         self.action_normalizer.update_(action)
         self.delta_normalizer.update_(next_observation - observation)
+
+    def in_frame(
+        self, observation: torch.Tensor, next_observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Transitions ``[*B, D]`` written in the frame of their state (as they are without a
+        ``frame``): what :meth:`loss` and :meth:`update_normalizers_` fit."""
+        if self.frame is None:
+            return observation, next_observation
+        canonical, frame = self.frame.canonicalize(observation)
+        return canonical, self.frame.apply(next_observation, frame)
 
     def frozen(self) -> FrozenEnsembleDynamics:
         """A float32 inference snapshot of the current weights and statistics, with the
@@ -558,6 +605,7 @@ class EnsembleDynamics(_EnsembleInterface):
         Returns:
             Tensor: shape ``[E]``, one loss per member.
         """
+        observation, next_observation = self.in_frame(observation, next_observation)
         target = self.delta_normalizer.normalize(next_observation - observation)
         mean, log_variance = self.normalized_delta(observation, action)
         squared_error = (mean - target).pow(2).flatten(1)

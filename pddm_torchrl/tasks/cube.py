@@ -213,6 +213,99 @@ def turn_cube_frame(observation: torch.Tensor, turn: torch.Tensor) -> torch.Tens
     return turned
 
 
+def _rotation_group() -> torch.Tensor:
+    """The 24 rotations that map the cube onto itself, the closure of the quarter turns about
+    ``z`` and ``x``: unit quaternions ``[24, 4]``, the identity first, one of ``q`` and ``-q``
+    each."""
+    group = [torch.tensor([1.0, 0.0, 0.0, 0.0])]
+    for element in group:  # the list grows while it is read: a breadth-first closure
+        for generator in (QUARTER_TURNS["z+90"], QUARTER_TURNS["x+90"]):
+            product = quaternion_product(element, generator)
+            if all(abs(float(product @ known)) < 1 - 1e-6 for known in group):
+                group.append(product)
+    return torch.stack(group)
+
+
+#: The cube's rotation group: the 24 turns of its own frame that map the box onto itself.
+CUBE_ROTATIONS = _rotation_group()
+
+
+def conjugate(quaternion: torch.Tensor) -> torch.Tensor:
+    """The conjugate ``(w, -x, -y, -z)``: the inverse of a unit quaternion, shape kept.
+
+    Examples:
+        >>> conjugate(QUARTER_TURNS["z+90"]).round(decimals=4)
+        tensor([ 0.7071, -0.0000, -0.0000, -0.7071])
+    """
+    return quaternion * quaternion.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+class CubeFaceFrame:
+    """Write every cube state in the frame of the cube's nearest face: a world model's frame
+    in which the cube's own symmetry holds by construction.
+
+    A turn of the cube's frame that maps the box onto itself (:data:`CUBE_ROTATIONS`) does not
+    change the dynamics (:func:`turn_cube_frame`), so of the 24 ways to write a state, one is
+    enough: :meth:`canonicalize` picks the turn ``g`` that brings the cube's quaternion ``q``
+    nearest the identity (the largest ``|w|`` of ``q (x) g``, its sign folded into ``g`` so that
+    ``w >= 0``), which leaves the cube within 62.8 degrees of the identity. A model that
+    predicts the next state in that frame and :meth:`restore` s it with the inverse turn sees
+    one cube resting in the palm where a plain model sees 24 (``docs/tasks.md``,
+    "Canonical frame"). The hand, the cube's centre, its world-frame velocities and the goal
+    are unchanged.
+
+    Examples:
+        >>> import torch
+        >>> from pddm_torchrl.rewards import CUBE_LAYOUT
+        >>> resting = torch.zeros(43)
+        >>> resting[CUBE_LAYOUT.slice("cube_quaternion")] = torch.tensor([1.0, 0.0, 0.0, 0.0])
+        >>> observation = turn_cube_frame(resting, QUARTER_TURNS["z+90"])  # turned left 90 deg
+        >>> canonical, turn = CubeFaceFrame().canonicalize(observation)
+        >>> canonical[CUBE_LAYOUT.slice("cube_rpy")].abs().max() < 1e-6  # reads as the identity
+        tensor(True)
+        >>> restored = CubeFaceFrame().restore(canonical, turn)
+        >>> torch.allclose(restored, observation, atol=1e-6)
+        True
+    """
+
+    def canonicalize(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The observation in its nearest face's frame, and the turn ``g`` that writes it so.
+
+        Args:
+            observation (Tensor): cube observations, shape ``[*B, 43]``.
+
+        Returns:
+            the canonical observation ``[*B, 43]`` and the turn, unit quaternions ``[*B, 4]``.
+        """
+        CUBE_LAYOUT.check(observation)
+        quaternion = CUBE_LAYOUT.get(observation, "cube_quaternion")
+        rotations = CUBE_ROTATIONS.to(quaternion)
+        # w of q (x) g for every g: q . conjugate(g), written elementwise (not a matmul, which
+        # autocast would take to bfloat16)
+        scalar = (quaternion.unsqueeze(-2) * conjugate(rotations)).sum(-1)
+        nearest = scalar.abs().argmax(dim=-1, keepdim=True)
+        sign = torch.where(scalar.gather(-1, nearest) < 0, -1.0, 1.0)
+        turn = rotations[nearest.squeeze(-1)] * sign
+        return turn_cube_frame(observation, turn), turn
+
+    def apply(self, observation: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
+        """``observation`` ``[*B, 43]`` written with the cube's frame turned by ``turn``
+        (``[*B, 4]``, broadcast): :func:`turn_cube_frame`."""
+        return turn_cube_frame(observation, turn)
+
+    def restore(self, observation: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
+        """Canonical observations ``[*B, 43]`` written back in the cube's own frame, with the
+        inverse of ``turn`` (``[*B, 4]``, broadcast). The quaternion is renormalized first (a
+        model's prediction need not be a unit quaternion) and the ``rpy`` angles are
+        recomputed from it."""
+        quaternion = CUBE_LAYOUT.get(observation, "cube_quaternion")
+        unit = observation.clone()
+        unit[..., CUBE_LAYOUT.slice("cube_quaternion")] = quaternion / quaternion.norm(
+            dim=-1, keepdim=True
+        )
+        return turn_cube_frame(unit, conjugate(turn))
+
+
 class CubeReorientation(PDDMTask):
     """Turn a cube in the palm of the Adroit hand to a goal orientation (observation 43, action 24).
 
