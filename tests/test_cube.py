@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from pddm_torchrl.envs import dm_control_env, make_env
+from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.rewards import CUBE_LAYOUT, CubeReward, quaternion_to_rpy
 from pddm_torchrl.tasks import cube
 from pddm_torchrl.tasks.adroit import HAND_JOINTS
@@ -261,3 +262,103 @@ def test_a_quarter_turn_of_the_cube_frame_is_a_symmetry_of_its_dynamics(name):
     torch.testing.assert_close(
         observe(turned), cube.turn_cube_frame(observe(plain), turn), atol=1e-6, rtol=0
     )
+
+
+# ---- the frame of the cube's nearest face ----
+
+
+def rotation_matrix(quaternion: torch.Tensor) -> np.ndarray:
+    matrix = np.empty(9)
+    mujoco.mju_quat2Mat(matrix, quaternion.double().numpy())
+    return matrix.reshape(3, 3)
+
+
+def test_the_cube_rotations_are_its_24_self_turns():
+    matrices = [rotation_matrix(q) for q in cube.CUBE_ROTATIONS]
+    assert len(matrices) == 24
+    for matrix in matrices:  # each maps the cube's axes onto its axes
+        np.testing.assert_allclose(np.abs(matrix).round(), np.abs(matrix), atol=1e-6)
+        assert np.linalg.det(matrix) == pytest.approx(1.0)
+    distinct = {tuple(matrix.round().astype(int).ravel()) for matrix in matrices}
+    assert len(distinct) == 24
+    for first in cube.CUBE_ROTATIONS:  # closed under composition
+        for second in cube.CUBE_ROTATIONS:
+            product = cube.quaternion_product(first, second)
+            assert (cube.CUBE_ROTATIONS @ product).abs().max() == pytest.approx(1.0, abs=1e-6)
+
+
+def random_cube_observations(count: int, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    observation = torch.randn(count, CUBE_LAYOUT.dim, generator=generator, dtype=torch.float64)
+    quaternion = torch.randn(count, 4, generator=generator, dtype=torch.float64)
+    quaternion = quaternion / quaternion.norm(dim=-1, keepdim=True)
+    observation[:, CUBE_LAYOUT.slice("cube_quaternion")] = quaternion
+    observation[:, CUBE_LAYOUT.slice("cube_rpy")] = quaternion_to_rpy(quaternion)
+    return observation
+
+
+def test_the_face_frame_brings_the_cube_near_the_identity_and_restores_it():
+    observation = random_cube_observations(2000)
+    frame = cube.CubeFaceFrame()
+    canonical, turn = frame.canonicalize(observation)
+    w = CUBE_LAYOUT.get(canonical, "cube_quaternion")[:, 0]
+    # within 62.8 degrees of the identity (the cube's farthest point from every self-turn)
+    assert w.min() >= math.cos(math.radians(62.8) / 2)
+    assert (w < math.cos(math.radians(45) / 2)).any()  # and not always within 45 degrees
+    torch.testing.assert_close(canonical[:, :27], observation[:, :27], atol=0, rtol=0)
+    torch.testing.assert_close(canonical[:, 34:], observation[:, 34:], atol=0, rtol=0)
+    torch.testing.assert_close(frame.restore(canonical, turn), observation)
+
+
+def test_every_self_turn_of_a_state_has_the_same_face_frame():
+    observation = random_cube_observations(500, seed=1)
+    frame = cube.CubeFaceFrame()
+    canonical, _ = frame.canonicalize(observation)
+    for rotation in cube.CUBE_ROTATIONS[1:]:
+        turned = cube.turn_cube_frame(observation, rotation.double())
+        assert (turned[:, 27:34] - observation[:, 27:34]).abs().max() > 0.5
+        torch.testing.assert_close(frame.canonicalize(turned)[0], canonical)
+
+
+def test_a_model_in_the_face_frame_is_equivariant_to_the_cube_self_turns():
+    torch.manual_seed(0)
+    observation = random_cube_observations(300, seed=2).float()
+    action = torch.rand(300, 24) * 2 - 1
+    plain = EnsembleDynamics(CUBE_LAYOUT.dim, 24, hidden_sizes=(32, 32))
+    framed = EnsembleDynamics(
+        CUBE_LAYOUT.dim, 24, hidden_sizes=(32, 32), frame=cube.CubeFaceFrame()
+    )
+    framed.load_state_dict(plain.state_dict())
+    turn = cube.CUBE_ROTATIONS[5].float()
+    for model in (framed, framed.frozen()):
+        turned_prediction = model.predict(cube.turn_cube_frame(observation, turn), action)
+        torch.testing.assert_close(
+            turned_prediction, cube.turn_cube_frame(model.predict(observation, action), turn)
+        )
+    turned_prediction = plain.predict(cube.turn_cube_frame(observation, turn), action)
+    wrong = turned_prediction - cube.turn_cube_frame(plain.predict(observation, action), turn)
+    assert wrong[..., 27:34].abs().max() > 0.1  # the plain model is not
+    # per-member states (the planner's rollouts) too
+    members = framed.predict(observation, action)
+    torch.testing.assert_close(
+        framed.predict(cube.turn_cube_frame(members, turn), action),
+        cube.turn_cube_frame(framed.predict(members, action), turn),
+    )
+
+
+def test_a_model_in_the_face_frame_fits_every_self_turn_as_one_transition():
+    observation = random_cube_observations(64, seed=3).float()
+    small_turn = torch.tensor([1.0, 0.05, 0.02, -0.03])
+    next_observation = cube.turn_cube_frame(observation, small_turn / small_turn.norm())
+    next_observation[:, :27] += 0.01
+    action = torch.zeros(64, 24)
+    model = EnsembleDynamics(CUBE_LAYOUT.dim, 24, hidden_sizes=(32, 32), frame=cube.CubeFaceFrame())
+    model.update_normalizers_(observation, action, next_observation)
+    statistics = [model.observation_normalizer.loc.clone(), model.delta_normalizer.loc.clone()]
+    loss = model.loss(observation[None], action[None], next_observation[None])
+    turn = cube.CUBE_ROTATIONS[9].float()
+    turned = [cube.turn_cube_frame(value, turn) for value in (observation, next_observation)]
+    model.update_normalizers_(turned[0], action, turned[1])
+    torch.testing.assert_close(model.observation_normalizer.loc, statistics[0])
+    torch.testing.assert_close(model.delta_normalizer.loc, statistics[1])
+    torch.testing.assert_close(model.loss(turned[0][None], action[None], turned[1][None]), loss)

@@ -144,6 +144,15 @@ def test_a_resumed_run_repeats_the_metrics_of_an_uninterrupted_one(tmp_path):
         (["+task=valve", "model.fit_dtype=int8"], "model.fit_dtype must be one of"),
         (["+task=valve", "model.augment=cube_turns_z"], "model.augment must be null for task"),
         (["+task=cube", "model.augment=swap_balls"], r"null or one of \['cube_turns_z', 'cube_t"),
+        (["+task=baoding", "model.frame=cube_faces"], "model.frame must be null for task"),
+        (
+            ["+task=cube", "model.frame=faces"],
+            r"model.frame must be null or one of \['cube_faces'\]",
+        ),
+        (
+            ["+task=cube", "model.frame=cube_faces", "model.augment=cube_turns_z"],
+            "adds nothing to model.frame=cube_faces",
+        ),
         (["+task=pen"], "pen"),
         ([], "No task selected: add \\+task=<name>"),
         (["+task=valve", "num_envs=3"], "multiple of num_envs"),

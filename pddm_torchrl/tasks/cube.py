@@ -215,12 +215,13 @@ def turn_cube_frame(observation: torch.Tensor, turn: torch.Tensor) -> torch.Tens
 
 def _rotation_group() -> torch.Tensor:
     """The 24 rotations that map the cube onto itself, the closure of the quarter turns about
-    ``z`` and ``x``: unit quaternions ``[24, 4]``, the identity first, one of ``q`` and ``-q``
-    each."""
-    group = [torch.tensor([1.0, 0.0, 0.0, 0.0])]
+    ``z`` and ``x``: unit quaternions ``[24, 4]`` (float64), the identity first, one of ``q``
+    and ``-q`` each."""
+    group = [torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)]
+    generators = [torch.tensor([1.0, 0.0, 0.0, 1.0]), torch.tensor([1.0, 1.0, 0.0, 0.0])]
     for element in group:  # the list grows while it is read: a breadth-first closure
-        for generator in (QUARTER_TURNS["z+90"], QUARTER_TURNS["x+90"]):
-            product = quaternion_product(element, generator)
+        for generator in generators:  # quarter turns about z and x, in float64
+            product = quaternion_product(element, generator.double() / math.sqrt(2.0))
             if all(abs(float(product @ known)) < 1 - 1e-6 for known in group):
                 group.append(product)
     return torch.stack(group)
