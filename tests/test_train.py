@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 from recipe_runs import ROOT, read_metrics, train, train_then_sigkill
 
 from pddm_torchrl.checkpoint import find_checkpoint
+from pddm_torchrl.loop import make_agent
 
 TINY_TASKS = ["valve", "cube", "cube8", "handwriting", "handwriting_arbitrary", "baoding"]
 
@@ -238,6 +239,30 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
     assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12.mp4"
+
+
+def test_a_cube_run_in_the_face_frame_evaluates_in_it(tmp_path):
+    train(
+        "+task=cube",
+        "profile=tiny",
+        "iterations=1",
+        "model.frame=cube_faces",
+        f"runs_root={tmp_path}",
+    )
+    run_dir = only_run(tmp_path, "cube")
+    config = OmegaConf.load(find_checkpoint(run_dir) / "config.yaml")
+    _, model, _ = make_agent(config, "cube", dict(config.task.eval_options))  # as evaluate.py
+    assert type(model.frame).__name__ == "CubeFaceFrame"
+    evaluate = [sys.executable, "recipes/evaluate.py", f"run_dir={run_dir}", "episodes=1"]
+    result = subprocess.run(
+        [*evaluate, "episode_length=5", "video=false"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=600,
+    )
+    assert "success rate" in result.stdout
 
 
 def test_resume_keeps_the_saved_iterations_and_refuses_a_run_in_use(tmp_path):
