@@ -12,11 +12,23 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def train(*overrides: str, env: dict | None = None, check: bool = True, timeout: float = 600):
-    """Run ``recipes/train.py`` with ``overrides`` to its end; with ``check``, a failure shows
+def train(*overrides: str, **kwargs):
+    """Run ``recipes/train.py`` with ``overrides`` to its end (:func:`run_recipe`)."""
+    return run_recipe("train.py", *overrides, **kwargs)
+
+
+def evaluate(*overrides: str, **kwargs):
+    """Run ``recipes/evaluate.py`` with ``overrides`` to its end (:func:`run_recipe`)."""
+    return run_recipe("evaluate.py", *overrides, **kwargs)
+
+
+def run_recipe(
+    script: str, *overrides: str, env: dict | None = None, check: bool = True, timeout: float = 600
+):
+    """Run ``recipes/<script>`` with ``overrides`` to its end; with ``check``, a failure shows
     the end of its stderr."""
     result = subprocess.run(
-        [sys.executable, "recipes/train.py", *overrides],
+        [sys.executable, f"recipes/{script}", *overrides],
         cwd=ROOT,
         env=env,
         capture_output=True,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
-from recipe_runs import ROOT, read_metrics, train, train_then_sigkill
+from recipe_runs import ROOT, evaluate, read_metrics, train, train_then_sigkill
 
 from pddm_torchrl.checkpoint import find_checkpoint
 from pddm_torchrl.loop import make_agent
@@ -218,22 +218,13 @@ def test_multirun_sweeps_planner_gamma(tmp_path):
 def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     train("+task=baoding", "profile=tiny", "iterations=1", f"runs_root={tmp_path}")
     run_dir = only_run(tmp_path, "baoding")
-    result = subprocess.run(
-        [
-            sys.executable,
-            "recipes/evaluate.py",
-            f"run_dir={run_dir}",
-            "episodes=2",
-            "episode_length=12",
-            "+task_options.direction=cw",
-            "+planner.model_dtype=bfloat16",
-            "video=true",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=600,
+    result = evaluate(
+        f"run_dir={run_dir}",
+        "episodes=2",
+        "episode_length=12",
+        "+task_options.direction=cw",
+        "+planner.model_dtype=bfloat16",
+        "video=true",
     )
     assert "success rate" in result.stdout
     (video,) = (run_dir / "evaluation").glob("*.mp4")
@@ -253,15 +244,7 @@ def test_a_cube_run_in_the_face_frame_evaluates_in_it(tmp_path):
     config = OmegaConf.load(find_checkpoint(run_dir) / "config.yaml")
     _, model, _ = make_agent(config, "cube", dict(config.task.eval_options))  # as evaluate.py
     assert type(model.frame).__name__ == "CubeFaceFrame"
-    evaluate = [sys.executable, "recipes/evaluate.py", f"run_dir={run_dir}", "episodes=1"]
-    result = subprocess.run(
-        [*evaluate, "episode_length=5", "video=false"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=600,
-    )
+    result = evaluate(f"run_dir={run_dir}", "episodes=1", "episode_length=5", "video=false")
     assert "success rate" in result.stdout
 
 
