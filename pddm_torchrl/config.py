@@ -292,7 +292,8 @@ def _validate_model(cfg: DictConfig) -> None:
             raise ValueError(
                 f"model.augment={model.augment} adds nothing to model.frame={model.frame}: in "
                 "the cube's face frame every quarter turn of a state is the state itself. Set "
-                "model.augment=null."
+                "model.augment=null, or model.frame=null to fit the turned rows in the plain "
+                "frame."
             )
     if model.get("fit", True):  # the simulator fits nothing
         _integer(cfg, "model.epochs")

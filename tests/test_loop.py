@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from pddm_torchrl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from pddm_torchrl.config import apply_profile, known_tasks, overridden_keys, validate
-from pddm_torchrl.loop import episode_metrics, make_buffer
+from pddm_torchrl.loop import episode_metrics, make_agent, make_buffer
 from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.rewards import CUBE_GOALS, CUBE_LAYOUT, VALVE_LAYOUT, CubeReward, ValveReward
 
@@ -58,6 +58,16 @@ def test_mppi_noise_std_comes_from_the_task_or_the_default(task, noise_std):
     with initialize_config_dir(str(CONF_DIR), version_base=None):
         cfg = compose("config", [f"+task={task}"])
     assert cfg.planner.noise_std == noise_std
+
+
+@pytest.mark.parametrize(
+    ("task", "frame"), [("cube", "CubeFaceFrame"), ("cube8", "CubeFaceFrame"), ("valve", None)]
+)
+def test_the_cube_tasks_fit_their_model_in_the_face_frame_by_default(task, frame):
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = compose("config", [f"+task={task}"])
+    _, model, _ = make_agent(cfg, cfg.task.name, dict(cfg.task.options))
+    assert (type(model.frame).__name__ if model.frame is not None else None) == frame
 
 
 def test_profile_applies_except_where_the_command_line_spoke():

@@ -11,4 +11,4 @@ fit_dtype: null            # null (float32) or bfloat16 (autocast matmuls, float
 warm_start: false           # the paper retrains from scratch each iteration (its ablation: little difference)
 validation_fraction: 0.1
 augment: ${oc.select:task.augment,null}  # null; baoding: swap_balls (on in task/baoding.yaml); cube: cube_turns_z or cube_turns_zx (pddm_torchrl.loop.make_augmentation)
-frame: ${oc.select:task.frame,null}  # null; cube: cube_faces, fit and predict in the frame of the cube's nearest face (pddm_torchrl.loop.make_frame)
+frame: ${oc.select:task.frame,null}  # null; cube: cube_faces (on in task/cube.yaml), fit and predict in the frame of the cube's nearest face (pddm_torchrl.loop.make_frame)

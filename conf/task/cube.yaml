@@ -21,3 +21,8 @@ num_envs: 6  # envs batched into one planner call (R must be a multiple)
 random_rollouts: 150
 random_rollout_length: 30
 random_policy: {speed_min: 0.05, speed_max: 0.15, hold: 2}
+# Not in the paper or the original code: the ensemble fits and predicts in the frame of the
+# cube's nearest face (pddm_torchrl.tasks.cube.CubeFaceFrame), where the cube's 24 self-turns
+# are one state. Seed 1, 2 goals: mean success 0.26 against the plain model's 0.18 over the same
+# 23 iterations (docs/results.md, "Seed 1 in the face frame"). null: the plain model.
+frame: cube_faces
