@@ -250,8 +250,8 @@ class CubeFaceFrame:
     enough: :meth:`canonicalize` picks the turn ``g`` that brings the cube's quaternion ``q``
     nearest the identity (the largest ``|w|`` of ``q (x) g``, its sign folded into ``g`` so that
     ``w >= 0``), which leaves the cube within 62.8 degrees of the identity. A model that
-    predicts the next state in that frame and :meth:`restore` s it with the inverse turn sees
-    one cube resting in the palm where a plain model sees 24 (``docs/tasks.md``,
+    predicts the next state in that frame and turns it back with :meth:`restore` sees one
+    cube resting in the palm where a plain model sees 24 (``docs/tasks.md``,
     "Canonical frame"). The hand, the cube's centre, its world-frame velocities and the goal
     are unchanged.
 
