@@ -241,6 +241,10 @@ def conjugate(quaternion: torch.Tensor) -> torch.Tensor:
     return quaternion * quaternion.new_tensor([1.0, -1.0, -1.0, -1.0])
 
 
+#: The conjugates of :data:`CUBE_ROTATIONS`, which :meth:`CubeFaceFrame.canonicalize` scores.
+_CONJUGATE_ROTATIONS = conjugate(CUBE_ROTATIONS)
+
+
 class CubeFaceFrame:
     """Write every cube state in the frame of the cube's nearest face: a world model's frame
     in which the cube's own symmetry holds by construction.
@@ -280,13 +284,12 @@ class CubeFaceFrame:
         """
         CUBE_LAYOUT.check(observation)
         quaternion = CUBE_LAYOUT.get(observation, "cube_quaternion")
-        rotations = CUBE_ROTATIONS.to(quaternion)
         # w of q (x) g for every g: q . conjugate(g), written elementwise (not a matmul, which
         # autocast would take to bfloat16)
-        scalar = (quaternion.unsqueeze(-2) * conjugate(rotations)).sum(-1)
+        scalar = (quaternion.unsqueeze(-2) * _CONJUGATE_ROTATIONS.to(quaternion)).sum(-1)
         nearest = scalar.abs().argmax(dim=-1, keepdim=True)
         sign = torch.where(scalar.gather(-1, nearest) < 0, -1.0, 1.0)
-        turn = rotations[nearest.squeeze(-1)] * sign
+        turn = CUBE_ROTATIONS.to(quaternion)[nearest.squeeze(-1)] * sign
         return turn_cube_frame(observation, turn), turn
 
     def apply(self, observation: torch.Tensor, turn: torch.Tensor) -> torch.Tensor:
@@ -299,12 +302,9 @@ class CubeFaceFrame:
         inverse of ``turn`` (``[*B, 4]``, broadcast). The quaternion is renormalized first (a
         model's prediction need not be a unit quaternion) and the ``rpy`` angles are
         recomputed from it."""
-        quaternion = CUBE_LAYOUT.get(observation, "cube_quaternion")
-        unit = observation.clone()
-        unit[..., CUBE_LAYOUT.slice("cube_quaternion")] = quaternion / quaternion.norm(
-            dim=-1, keepdim=True
-        )
-        return turn_cube_frame(unit, conjugate(turn))
+        norm = CUBE_LAYOUT.get(observation, "cube_quaternion").norm(dim=-1, keepdim=True)
+        # the product is linear in each factor: q (x) (g* / |q|) is (q / |q|) (x) g*
+        return turn_cube_frame(observation, conjugate(turn) / norm)
 
 
 class CubeReorientation(PDDMTask):
