@@ -24,5 +24,6 @@ random_policy: {speed_min: 0.05, speed_max: 0.15, hold: 2}
 # Not in the paper or the original code: the ensemble fits and predicts in the frame of the
 # cube's nearest face (pddm_torchrl.tasks.cube.CubeFaceFrame), where the cube's 24 self-turns
 # are one state. Seed 1, 2 goals: mean success 0.26 against the plain model's 0.18 over the same
-# 23 iterations (docs/results.md, "Seed 1 in the face frame"). null: the plain model.
+# 24 iterations, best 3-iteration mean 0.37 of 30 (docs/results.md, "Seed 1 in the face frame").
+# null: the plain model.
 frame: cube_faces
