@@ -367,6 +367,9 @@ def test_normalizer_constant_columns_are_safe():
     normalized = normalizer.normalize(torch.randn(10, 3) * 100)
     assert torch.isfinite(normalized).all()
     torch.testing.assert_close(normalizer.normalize(data)[:, 1:], torch.zeros(50, 2))
+    assert normalizer.constant.tolist() == [False, True, True]
+    unnormalized = normalizer.unnormalize(torch.randn(10, 3))
+    torch.testing.assert_close(unnormalized[:, 1:], torch.tensor([[4.0, 0.0]]).expand(10, 2))
 
 
 def test_normalizer_rejects_wrong_shape():
@@ -380,7 +383,7 @@ def test_normalizer_statistics_are_buffers():
     assert {
         f"{name}_normalizer.{stat}"
         for name in ("observation", "action", "delta")
-        for stat in ("loc", "scale")
+        for stat in ("loc", "scale", "constant")
     } == buffer_names
     assert not any("normalizer" in name for name, _ in model.named_parameters())
 
@@ -418,6 +421,21 @@ def test_constant_columns_fit_without_nan():
     assert torch.isfinite(losses["validation_loss"]).all()
     prediction = model.predict(10 * torch.randn(8, D), 10 * torch.randn(8, A))
     assert torch.isfinite(prediction).all()
+
+
+def test_a_column_that_never_moved_in_the_data_is_predicted_unchanged():
+    """A goal drawn per episode and held within it: it varies over the rows, its delta never
+    does, so both forwards carry it over exactly, off the data as on it."""
+    step = linear_system()
+    rows = transitions(lambda s, a: step(s, a).index_copy(-1, torch.tensor([2]), s[:, 2:3]), 300)
+    model = make_model()
+    fit(model, rows, epochs=2, batch_size=100, progress=False)
+    assert model.delta_normalizer.constant.tolist() == [False, False, True, False, False]
+    observation, action = 10 * torch.randn(E, 8, D), 10 * torch.randn(8, A)
+    for forward in (model, model.frozen()):
+        prediction = forward.predict(observation, action)
+        torch.testing.assert_close(prediction[..., 2], observation[..., 2], rtol=0, atol=0)
+        assert (prediction[..., [0, 1, 3, 4]] != observation[..., [0, 1, 3, 4]]).all()
 
 
 # ---- fitting ----

@@ -362,12 +362,12 @@ class FrozenEnsembleDynamics(_EnsembleInterface):
         for layer, weight in zip(linears[1:], weights[1:], strict=True):
             biases.append(torch.baddbmm(layer.bias, biases[-1], weight))
         weights[0] = weights[0] / torch.cat(scales).unsqueeze(-1)
-        weights[-1] = weights[-1][..., :dim] * delta.scale
+        weights[-1] = weights[-1][..., :dim] * delta.unnormalize_scale
         self.threads = intra_op_threads()
         self.chunks = row_split(self.ensemble_size, self.threads)
         self.weights = [repeat_members(weight, self.chunks) for weight in weights]
         self.floors = [repeat_members(bias.neg(), self.chunks) for bias in biases[:-1]]
-        self.output_bias = biases[-1][..., :dim] * delta.scale + delta.loc
+        self.output_bias = biases[-1][..., :dim] * delta.unnormalize_scale + delta.loc
         self.observation_loc = model.observation_normalizer.loc
         self.action_loc = model.action_normalizer.loc
 

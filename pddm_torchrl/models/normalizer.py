@@ -17,7 +17,10 @@ class Normalizer(nn.Module):
 
     A column whose standard deviation is at most ``min_scale`` (a constant column, such as a
     goal that never changes within the data) keeps ``scale = 1``: it is only centred, so it
-    normalizes to exactly zero on the data and never to NaN or inf off it.
+    normalizes to exactly zero on the data and never to NaN or inf off it. It unnormalizes to
+    its constant ``loc`` whatever the input, so a model whose output is unnormalized (the
+    ensemble's state delta) never moves a column that never moved in its data: the delta of a
+    goal held within each episode is predicted exactly zero.
 
     Args:
         dim (int): the number of columns ``D``.
@@ -34,10 +37,13 @@ class Normalizer(nn.Module):
         >>> normalizer.unnormalize(normalizer.normalize(data))
         tensor([[1., 5.],
                 [3., 5.]])
+        >>> normalizer.unnormalize(torch.tensor([[0.5, 0.5]]))  # the constant column stays 5
+        tensor([[2.5000, 5.0000]])
     """
 
     loc: torch.Tensor
     scale: torch.Tensor
+    constant: torch.Tensor
 
     def __init__(self, dim: int, min_scale: float = 1e-6):
         super().__init__()
@@ -45,6 +51,7 @@ class Normalizer(nn.Module):
         self.min_scale = min_scale
         self.register_buffer("loc", torch.zeros(dim))
         self.register_buffer("scale", torch.ones(dim))
+        self.register_buffer("constant", torch.zeros(dim, dtype=torch.bool))
 
     @property
     def dim(self) -> int:
@@ -69,16 +76,24 @@ class Normalizer(nn.Module):
         data = data.to(self.loc.dtype)
         std = data.std(0, correction=0)
         self.loc.copy_(data.mean(0))
-        self.scale.copy_(torch.where(std > self.min_scale, std, torch.ones_like(std)))
+        self.constant.copy_(std <= self.min_scale)
+        self.scale.copy_(std.masked_fill(self.constant, 1.0))
         return self
+
+    @property
+    def unnormalize_scale(self) -> torch.Tensor:
+        """The factor of :meth:`unnormalize`, ``[D]``: ``scale``, and ``0`` in the constant
+        columns."""
+        return self.scale.masked_fill(self.constant, 0.0)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """``(x - loc) / scale`` for ``x`` of shape ``[*B, D]``."""
         return (x - self.loc) / self.scale
 
     def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
-        """``x * scale + loc`` for ``x`` of shape ``[*B, D]``, the inverse of :meth:`normalize`."""
-        return torch.addcmul(self.loc, x, self.scale)
+        """``x * scale + loc`` for ``x`` of shape ``[*B, D]``, the inverse of :meth:`normalize` on
+        the data; ``loc`` in the constant columns."""
+        return torch.addcmul(self.loc, x, self.unnormalize_scale)
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}, min_scale={self.min_scale}"
