@@ -3,6 +3,7 @@
     python recipes/evaluate.py run_dir=runs/baoding/<run> episodes=5 episode_length=1000
     python recipes/evaluate.py run_dir=runs/baoding/<run> +task_options.direction=cw  # repurposing
     python recipes/evaluate.py run_dir=runs/valve/<run> +planner.model_dtype=bfloat16  # in bf16
+    python recipes/evaluate.py run_dir=runs/cube/<run> +task_options.goals=right_90  # one goal
     python recipes/evaluate.py model=simulator +task=valve episodes=10  # the ground truth
 
 ``model=simulator`` needs no training run: the planner of the training config

@@ -199,6 +199,24 @@ def test_bad_num_goals_raise_a_clear_error():
         make_env("cube", num_goals="8")
 
 
+@pytest.mark.parametrize("goals", ["right_90", ["left_45", "up_90"]])
+def test_the_goals_option_draws_only_the_goals_it_names(goals):
+    env = cube.load(num_goals=8, goals=goals, random=1)
+    names = set()
+    for _ in range(12):
+        observation = env.reset().observation
+        names.add(env.task.goal_name)
+        np.testing.assert_array_equal(observation["goal_rpy"], cube.CUBE_GOALS[env.task.goal_name])
+    assert names == ({goals} if isinstance(goals, str) else set(goals))
+
+
+def test_bad_goals_raise_a_clear_error():
+    with pytest.raises(ValueError, match=r"Unknown goal 'up'; accepted values are \['left_90'"):
+        make_env("cube", goals=["up"])
+    with pytest.raises(ValueError, match="goals is empty"):
+        cube.load(goals=[])
+
+
 def test_camera_0_shows_the_cube(env):
     env.reset()
     segmentation = env.physics.render(64, 64, camera_id=0, segmentation=True)

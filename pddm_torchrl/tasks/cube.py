@@ -15,6 +15,7 @@ axis across the palm (its fingertip-facing side tips up / down).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -85,14 +86,24 @@ _FACE_COLOURS = (
 _MARK_HALF_SIZE, _MARK_HALF_THICKNESS = 0.022, 0.0005
 
 
-def goal_names(num_goals: int) -> tuple[str, ...]:
-    """The names of the goals of ``num_goals`` (2 or 8); other values raise a ``ValueError``.
+def goal_names(num_goals: int, goals: str | Sequence[str] | None = None) -> tuple[str, ...]:
+    """The goals an episode is drawn from: ``goals`` when given (one name of :data:`CUBE_GOALS`
+    or a list of them), else the set of ``num_goals`` (2 or 8). Unknown values raise a
+    ``ValueError``.
 
     Examples:
         >>> goal_names(2)
         ('left_90', 'right_90')
+        >>> goal_names(8, goals="right_90")
+        ('right_90',)
     """
-    return GOAL_SETS[check_choice("num_goals", num_goals, sorted(GOAL_SETS))]
+    check_choice("num_goals", num_goals, sorted(GOAL_SETS))
+    if goals is None:
+        return GOAL_SETS[num_goals]
+    names = (goals,) if isinstance(goals, str) else tuple(goals)
+    if not names:
+        raise ValueError(f"goals is empty; name one or more of {list(CUBE_GOALS)}.")
+    return tuple(check_choice("goal", name, list(CUBE_GOALS)) for name in names)
 
 
 def _add_cube(spec: mujoco.MjSpec) -> None:
@@ -314,7 +325,8 @@ class CubeReorientation(PDDMTask):
     reach the ends of each actuator's range, as in the original code (see
     :meth:`~pddm_torchrl.tasks.base.PDDMTask.control_from_action`).
 
-    At every reset the goal is drawn uniformly from :data:`GOAL_SETS` ``[num_goals]``, the
+    At every reset the goal is drawn uniformly from :data:`GOAL_SETS` ``[num_goals]`` (or from
+    ``goals``), the
     hand is put at the zero action's targets, the cube is put in at :data:`DROP_IN_POSITION`
     with its ``x, y`` offset by ``U(-4 mm, 4 mm)`` and its yaw by ``U(-0.1, 0.1)`` rad, and
     :data:`SETTLE_TIME` seconds are simulated with the zero action (mapped as every step maps
@@ -327,6 +339,9 @@ class CubeReorientation(PDDMTask):
         random (int, np.random.RandomState or None): seed or random state of the episodes.
 
     Keyword Args:
+        goals (str, sequence of str or None): a name of :data:`CUBE_GOALS` or a list of them,
+            drawn from instead of ``num_goals``' set (``"right_90"``: every episode turns
+            right). Defaults to ``None``.
         max_joint_speed (float or None): the targets' rate limit (rad/s, see
             :class:`~pddm_torchrl.tasks.base.PDDMTask`); ``None`` (the default) sets none.
 
@@ -342,8 +357,15 @@ class CubeReorientation(PDDMTask):
     zero_action_pose = ZERO_ACTION_POSE
     episode_goal_fields = ("goal_rpy",)
 
-    def __init__(self, num_goals: int = 2, random=None, *, max_joint_speed: float | None = None):
-        self.goal_options = goal_names(num_goals)
+    def __init__(
+        self,
+        num_goals: int = 2,
+        random=None,
+        *,
+        goals: str | Sequence[str] | None = None,
+        max_joint_speed: float | None = None,
+    ):
+        self.goal_options = goal_names(num_goals, goals)
         super().__init__(CubeReward(), random=random, max_joint_speed=max_joint_speed)
         self.goal_name = self.goal_options[0]
 
@@ -387,13 +409,20 @@ class CubeReorientation(PDDMTask):
 
 
 def load(
-    *, num_goals: int = 2, max_joint_speed: float | None = MAX_JOINT_SPEED, random=None
+    *,
+    num_goals: int = 2,
+    goals: str | Sequence[str] | None = None,
+    max_joint_speed: float | None = MAX_JOINT_SPEED,
+    random=None,
 ) -> control.Environment:
     """The cube-reorientation dm_control environment (control timestep 0.1 s, Table 2).
 
     Keyword Args:
         num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right,
             up, down). Defaults to 2.
+        goals (str, sequence of str or None): a name of :data:`CUBE_GOALS` or a list of them,
+            drawn from instead of ``num_goals``' set (``"right_90"``: every episode turns
+            right). Defaults to ``None``.
         max_joint_speed (float or None): the position targets' rate limit (rad/s, see
             :class:`~pddm_torchrl.tasks.base.PDDMTask`). Defaults to 3 (0.3 rad a control
             step), the original code's; ``None``: no limit.
@@ -406,7 +435,9 @@ def load(
         >>> env.reset().observation["cube_quaternion"].shape
         (4,)
     """
-    task = CubeReorientation(num_goals=num_goals, random=random, max_joint_speed=max_joint_speed)
+    task = CubeReorientation(
+        num_goals=num_goals, random=random, goals=goals, max_joint_speed=max_joint_speed
+    )
     return make_control_environment(physics_from_spec(cube_scene_spec()), task, CONTROL_TIMESTEP)
 
 
