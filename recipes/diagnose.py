@@ -15,7 +15,7 @@ and their disagreement per observation block and horizon step. With MPPI, the ef
 sample size ``1 / sum_k w_k^2`` of each step's weights is read from the weights the planner
 computed for its candidates (:func:`~pddm_torchrl.diagnostics.recorded_weights`).
 
-Writes into ``<run_dir>/diagnostics/``, under ``<task>_<planner changes>_T<length>``:
+Writes into ``<run_dir>/diagnostics/``, under ``<task>_<planner changes>_T<length>_seed<seed>``:
 
 - ``..._error.csv``: ``block, horizon_step, error, disagreement``, one row per block and step
   ``1..H``, each the mean over all control steps of all episodes;
@@ -59,6 +59,7 @@ from pddm_torchrl.envs import make_env
 from pddm_torchrl.loop import make_agent
 from pddm_torchrl.models import EnsembleDynamics, SimulatorDynamics, with_physics_state
 from pddm_torchrl.planners import FilteredMPPIPlanner
+from pddm_torchrl.report import evaluation_name
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -154,7 +155,7 @@ def main(cfg: DictConfig) -> None:
     error = torch.stack(errors).mean(0)  # [H, F]
     disagreement = torch.stack(spreads).mean(0)
 
-    name = "_".join([task, *(f"{key}-{value}" for key, value in cfg.planner.items()), f"T{length}"])
+    name = evaluation_name(task, cfg.planner, length, cfg.seed)
     out_dir = run_dir / "diagnostics"
     out_dir.mkdir(exist_ok=True)
     with open(out_dir / f"{name}_error.csv", "w", newline="") as file:

@@ -15,8 +15,8 @@ The model trained on the run's task is reused as is; ``task_options`` change the
 time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
 without training; ``planner`` entries replace the run's planner settings (precision, samples,
 noise). Prints the success rate and writes the metrics to
-``<run_dir>/evaluation/<task>_<options>_T<length>.json`` and, with ``video=true``, an mp4 of
-the first episode beside it.
+``<run_dir>/evaluation/<task>_<options>_T<length>_seed<seed>.json`` and, with ``video=true``,
+an mp4 of the first episode beside it.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import find_checkpoint, load_weights
 from pddm_torchrl.loop import evaluate_episodes, make_agent
 from pddm_torchrl.memory import retain_freed_memory
+from pddm_torchrl.report import evaluation_name
 
 
 @hydra.main(config_path="../conf", config_name="evaluate", version_base=None)
@@ -59,7 +60,7 @@ def main(cfg: DictConfig) -> None:
         model.load_state_dict(load_weights(checkpoint / "model.pt"))
     length = cfg.episode_length or run.task.rollout_length
     changes = {**options, **cfg.planner}
-    name = "_".join([task, *(f"{key}-{value}" for key, value in changes.items()), f"T{length}"])
+    name = evaluation_name(task, changes, length, cfg.seed)
     out_dir = run_dir / "evaluation"
     torch.manual_seed(cfg.seed)
     metrics = evaluate_episodes(

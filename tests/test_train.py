@@ -229,7 +229,7 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     assert "success rate" in result.stdout
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
-    assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12.mp4"
+    assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12_seed12345.mp4"
 
 
 def test_a_cube_run_in_the_face_frame_evaluates_in_it(tmp_path):
