@@ -53,7 +53,7 @@ def test_diagnose_writes_errors_per_block_and_horizon_step(diagnosed_run):
     run_dir, stdout = diagnosed_run
     planner = OmegaConf.load(run_dir / "checkpoint" / "config.yaml").planner
     out_dir = run_dir / "diagnostics"
-    name = f"valve_T{EPISODE_LENGTH}"
+    name = f"valve_T{EPISODE_LENGTH}_seed12345"  # conf/diagnose.yaml's seed
     assert (out_dir / f"{name}.png").stat().st_size > 0
     rows = read_csv(out_dir / f"{name}_error.csv")
     blocks = make_reward("valve").layout.names
