@@ -344,4 +344,4 @@ def test_evaluate_the_simulator_without_a_run(tmp_path):
         capture_output=True,
         timeout=300,
     )
-    assert list((run_dir / "evaluation").glob("valve_*T3.json"))
+    assert list((run_dir / "evaluation").glob("valve_*T3_seed12345.json"))
