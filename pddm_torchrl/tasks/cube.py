@@ -326,12 +326,12 @@ class CubeReorientation(PDDMTask):
     :meth:`~pddm_torchrl.tasks.base.PDDMTask.control_from_action`).
 
     At every reset the goal is drawn uniformly from :data:`GOAL_SETS` ``[num_goals]`` (or from
-    ``goals``), the
-    hand is put at the zero action's targets, the cube is put in at :data:`DROP_IN_POSITION`
-    with its ``x, y`` offset by ``U(-4 mm, 4 mm)`` and its yaw by ``U(-0.1, 0.1)`` rad, and
-    :data:`SETTLE_TIME` seconds are simulated with the zero action (mapped as every step maps
-    it, :meth:`~pddm_torchrl.tasks.base.PDDMTask.hold_zero_action`) so that the first
-    observation shows the cube at rest (the simulation clock is then set back to 0).
+    ``goals``), the hand is put at the zero action's targets, the cube is put in at
+    :data:`DROP_IN_POSITION` with its ``x, y`` offset by ``U(-4 mm, 4 mm)`` and its yaw by
+    ``U(-0.1, 0.1)`` rad, and :data:`SETTLE_TIME` seconds are simulated with the zero action
+    (mapped as every step maps it, :meth:`~pddm_torchrl.tasks.base.PDDMTask.hold_zero_action`)
+    so that the first observation shows the cube at rest (the simulation clock is then set
+    back to 0).
 
     Args:
         num_goals (int): 2 (left or right 90 degrees) or 8 (90 and 45 degrees left, right, up,
