@@ -3,19 +3,22 @@ concentrate.
 
     python recipes/diagnose.py run_dir=runs/baoding/<run> episodes=1 episode_length=100
     python recipes/diagnose.py run_dir=runs/baoding/<run> +planner.model_dtype=bfloat16
+    python recipes/diagnose.py run_dir=runs/cube/<run> +task_options.goals=right_90
 
 The run's planner, with the ensemble of its checkpoint, plans ``episodes`` episodes on a fresh
-env of its task (``task.eval_options``) that also carries the true physics state
-(:class:`~pddm_torchrl.models.PhysicsState`). At every control step the plan the planner
-executes (``("next", "_plan")``, ``[H, A]``) is rolled open loop from the true state through
-every member of the ensemble (the planner's own ``predict``, so ``model_dtype`` applies) and
-through the task's simulator (:class:`~pddm_torchrl.models.SimulatorDynamics`, the ground
-truth): :func:`~pddm_torchrl.diagnostics.block_errors` gives the error of the members' mean
-and their disagreement per observation block and horizon step. With MPPI, the effective
-sample size ``1 / sum_k w_k^2`` of each step's weights is read from the weights the planner
-computed for its candidates (:func:`~pddm_torchrl.diagnostics.recorded_weights`).
+env of its task (``task.eval_options``, with ``task_options`` merged over them as in
+``recipes/evaluate.py``: one goal of the cube, baoding's other direction) that also carries the
+true physics state (:class:`~pddm_torchrl.models.PhysicsState`). At every control step the plan
+the planner executes (``("next", "_plan")``, ``[H, A]``) is rolled open loop from the true state
+through every member of the ensemble (the planner's own ``predict``, so ``model_dtype`` applies)
+and through the task's simulator (:class:`~pddm_torchrl.models.SimulatorDynamics`, the ground
+truth): :func:`~pddm_torchrl.diagnostics.block_errors` gives the error of the members' mean and
+their disagreement per observation block and horizon step. With MPPI, the effective sample size
+``1 / sum_k w_k^2`` of each step's weights is read from the weights the planner computed for its
+candidates (:func:`~pddm_torchrl.diagnostics.recorded_weights`).
 
-Writes into ``<run_dir>/diagnostics/``, under ``<task>_<planner changes>_T<length>_seed<seed>``:
+Writes into ``<run_dir>/diagnostics/``, under ``<task>_<options>_T<length>_seed<seed>`` (the
+task's options and the planner's changes, as evaluate.py names its files):
 
 - ``..._error.csv``: ``block, horizon_step, error, disagreement``, one row per block and step
   ``1..H``, each the mean over all control steps of all episodes;
@@ -101,7 +104,7 @@ def main(cfg: DictConfig) -> None:
     run = OmegaConf.load(checkpoint / "config.yaml")
     run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
-    options = OmegaConf.to_container(run.task.eval_options, resolve=True)
+    options = {**OmegaConf.to_container(run.task.eval_options, resolve=True), **cfg.task_options}
     reward, model, planner = make_agent(run, task, options)
     if not isinstance(model, EnsembleDynamics):
         raise ValueError(f"{run_dir} plans with the simulator: there is no learned model.")
@@ -155,7 +158,7 @@ def main(cfg: DictConfig) -> None:
     error = torch.stack(errors).mean(0)  # [H, F]
     disagreement = torch.stack(spreads).mean(0)
 
-    name = evaluation_name(task, cfg.planner, length, cfg.seed)
+    name = evaluation_name(task, {**options, **cfg.planner}, length, cfg.seed)
     out_dir = run_dir / "diagnostics"
     out_dir.mkdir(exist_ok=True)
     with open(out_dir / f"{name}_error.csv", "w", newline="") as file:

@@ -73,6 +73,27 @@ def test_diagnose_writes_errors_per_block_and_horizon_step(diagnosed_run):
     assert "the simulator drops 0 of 3" in stdout
 
 
+def test_task_options_are_merged_and_name_the_files(diagnosed_run):
+    run_dir, _ = diagnosed_run
+    option = "+task_options.max_joint_speed=2.5"
+    result = run(
+        "recipes/diagnose.py", f"run_dir={run_dir}", option, f"episode_length={EPISODE_LENGTH}"
+    )
+    name = f"valve_max_joint_speed-2.5_T{EPISODE_LENGTH}_seed12345"
+    assert f"{name}: {EPISODE_LENGTH} control steps" in result.stdout
+    assert (run_dir / "diagnostics" / f"{name}_error.csv").stat().st_size > 0
+
+
+def test_an_unknown_task_option_fails_before_writing(diagnosed_run):
+    run_dir, _ = diagnosed_run
+    before = sorted((run_dir / "diagnostics").iterdir())
+    result = run("recipes/diagnose.py", f"run_dir={run_dir}", "+task_options.speed=1", check=False)
+    assert result.returncode != 0
+    assert "Unknown option(s) ['speed'] for task 'valve'" in result.stderr
+    assert "max_joint_speed" in result.stderr  # the accepted options are listed
+    assert sorted((run_dir / "diagnostics").iterdir()) == before
+
+
 def test_diagnose_of_a_missing_run_fails_before_writing(tmp_path):
     missing = tmp_path / "no_run"
     result = run("recipes/diagnose.py", f"run_dir={missing}", check=False)
