@@ -361,17 +361,100 @@ def make_random_collector(
     )
 
 
+def episode_outcomes(batch: TensorDictBase, reward: TaskReward) -> list[dict]:
+    """One record per complete episode of a batch, in the order of its trajectories.
+
+    An episode is complete when its last transition is ``done`` (a drop or the time limit).
+    Each record holds ``"reward"`` (the return), ``"length"``, ``"success"``
+    (``reward.episode_success``), ``"dropped"`` (a termination) and the task's measures
+    (``reward.episode_measures``, taken over the episode's observations from its first one on,
+    ``docs/tasks.md``), and ``"goal"`` where ``reward.episode_goal`` names the episode's goal
+    (the cube). :func:`episode_metrics` averages them; ``recipes/evaluate.py`` also writes them
+    as they are, so two settings can be compared episode by episode on the same resets.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from pddm_torchrl.rewards import ValveReward
+        >>> observation = torch.zeros(3, 21)  # the valve at its goal (angle error 0)
+        >>> batch = TensorDict({
+        ...     "collector": {"traj_ids": torch.tensor([0, 0, 1])},
+        ...     "observation": observation,
+        ...     "next": {"observation": observation, "reward": torch.ones(3, 1),
+        ...              "done": torch.tensor([[False], [True], [False]]),
+        ...              "terminated": torch.zeros(3, 1, dtype=torch.bool)},
+        ... }, batch_size=[3])
+        >>> episode_outcomes(batch, ValveReward())  # the second episode is cut off: not complete
+        [{'reward': 2.0, 'length': 2, 'success': True, 'dropped': False, 'original_score': 0.0}]
+    """
+    trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
+    lengths = trajectories["collector", "mask"].sum(-1)
+    last = (lengths - 1).clamp_min(0)
+    complete = trajectories["next", "done"].squeeze(-1)[torch.arange(len(lengths)), last]
+    outcomes = []
+    for index in torch.nonzero(complete & (lengths > 0)).flatten().tolist():
+        episode = trajectories[index, : int(lengths[index])]
+        terminated = episode["next", "terminated"].squeeze(-1)
+        observations = torch.cat([episode["observation"][:1], episode["next", "observation"]])
+        started = torch.cat([torch.zeros_like(terminated[:1]), terminated])
+        goal = reward.episode_goal(observations)
+        outcomes.append(
+            {
+                "reward": float(episode["next", "reward"].sum()),
+                "length": int(lengths[index]),
+                "success": bool(reward.episode_success(episode["next", "observation"], terminated)),
+                "dropped": bool(terminated.any()),
+                **reward.episode_measures(observations, started),
+                **({"goal": goal} if goal is not None else {}),
+            }
+        )
+    return outcomes
+
+
+# The averages of :func:`summarize_episodes` and the record entry each is taken over.
+_AVERAGES = {
+    "episode_reward": "reward",
+    "episode_length": "length",
+    "success_rate": "success",
+    "drop_rate": "dropped",
+}
+
+
+def summarize_episodes(outcomes: list[dict]) -> dict[str, float]:
+    """Average :func:`episode_outcomes`' records: return, length, success rate, drop rate and
+    each of the task's measures, then, for a task with named goals, the same split by goal.
+
+    ``episodes/<goal>``, ``success_rate/<goal>``, ``drop_rate/<goal>`` and ``<measure>/<goal>``
+    give the episodes of each goal, in goal-name order. Without an episode every average is
+    ``nan``.
+    """
+    if not outcomes:
+        return {"episodes": 0, **dict.fromkeys(sorted(_AVERAGES), math.nan)}
+    recorded = dict.fromkeys(key for outcome in outcomes for key in outcome)
+    names = [name for name in recorded if name not in {*_AVERAGES.values(), "goal"}]
+
+    def mean(key: str, episodes: list[dict]) -> float:
+        return sum(float(episode[key]) for episode in episodes) / len(episodes)
+
+    metrics = {
+        "episodes": len(outcomes),
+        **{average: mean(key, outcomes) for average, key in _AVERAGES.items()},
+        **{name: mean(name, outcomes) for name in names},
+    }
+    for goal in sorted({o["goal"] for o in outcomes if "goal" in o}):
+        episodes = [o for o in outcomes if o.get("goal") == goal]
+        metrics[f"episodes/{goal}"] = len(episodes)
+        metrics[f"success_rate/{goal}"] = mean("success", episodes)
+        metrics[f"drop_rate/{goal}"] = mean("dropped", episodes)
+        for name in names:
+            metrics[f"{name}/{goal}"] = mean(name, episodes)
+    return metrics
+
+
 def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, float]:
     """Return, length, success rate, drop rate and the task's measures of the complete
-    episodes in a batch, and for a task with named goals the same split by goal.
-
-    An episode is complete when its last transition is ``done`` (a drop or the time limit);
-    success follows ``reward.episode_success`` and the measures ``reward.episode_measures``
-    (e.g. baoding's rotation and turn90/turn180 success, the original code's score), taken
-    over the episode's observations from its first one on and averaged over the episodes
-    (``docs/tasks.md``). Where ``reward.episode_goal`` names each episode's goal (the cube),
-    ``episodes/<goal>``, ``success_rate/<goal>``, ``drop_rate/<goal>`` and ``<measure>/<goal>``
-    give the episodes of each goal met in the batch, in goal-name order.
+    episodes in a batch, and for a task with named goals the same split by goal: the averages
+    (:func:`summarize_episodes`) of its :func:`episode_outcomes`.
 
     Examples:
         >>> import torch
@@ -395,46 +478,7 @@ def episode_metrics(batch: TensorDictBase, reward: TaskReward) -> dict[str, floa
         >>> metrics["goal_reached/left_90"], metrics["goal_reached/right_45"]
         (1.0, 0.0)
     """
-    trajectories = split_trajectories(batch.reshape(-1) if batch.ndim > 1 else batch)
-    mask = trajectories["collector", "mask"]
-    lengths = mask.sum(-1)
-    last = (lengths - 1).clamp_min(0)
-    rows = torch.arange(len(lengths))
-    complete = trajectories["next", "done"].squeeze(-1)[rows, last] & (lengths > 0)
-    returns, successes, drops, steps, measures, goals = [], [], [], [], [], []
-    for index in torch.nonzero(complete).flatten().tolist():
-        length = int(lengths[index])
-        steps.append(length)
-        episode = trajectories[index, :length]
-        terminated = episode["next", "terminated"].squeeze(-1)
-        returns.append(float(episode["next", "reward"].sum()))
-        successes.append(bool(reward.episode_success(episode["next", "observation"], terminated)))
-        drops.append(bool(terminated.any()))
-        observations = torch.cat([episode["observation"][:1], episode["next", "observation"]])
-        started = torch.cat([torch.zeros_like(terminated[:1]), terminated])
-        measures.append(reward.episode_measures(observations, started))
-        goals.append(reward.episode_goal(observations))
-    names = list(dict.fromkeys(name for episode in measures for name in episode))
-    if not returns:
-        nan = {"episode_reward", "episode_length", "success_rate", "drop_rate", *names}
-        return {"episodes": 0, **dict.fromkeys(sorted(nan), math.nan)}
-    count = len(returns)
-    metrics = {
-        "episodes": count,
-        "episode_reward": sum(returns) / count,
-        "episode_length": sum(steps) / count,
-        "success_rate": sum(successes) / count,
-        "drop_rate": sum(drops) / count,
-        **{name: sum(episode[name] for episode in measures) / count for name in names},
-    }
-    for goal in sorted(set(goals) - {None}):
-        episodes = [index for index, name in enumerate(goals) if name == goal]
-        metrics[f"episodes/{goal}"] = len(episodes)
-        metrics[f"success_rate/{goal}"] = sum(successes[i] for i in episodes) / len(episodes)
-        metrics[f"drop_rate/{goal}"] = sum(drops[i] for i in episodes) / len(episodes)
-        for name in names:
-            metrics[f"{name}/{goal}"] = sum(measures[i][name] for i in episodes) / len(episodes)
-    return metrics
+    return summarize_episodes(episode_outcomes(batch, reward))
 
 
 def evaluate_episodes(
@@ -447,8 +491,10 @@ def evaluate_episodes(
     seed: int,
     reward: TaskReward,
     video_path=None,
-) -> dict[str, float]:
-    """Run ``episodes`` planner episodes of up to ``episode_length`` steps on a fresh env.
+) -> list[dict]:
+    """Run ``episodes`` planner episodes of up to ``episode_length`` steps on a fresh env and
+    return their :func:`episode_outcomes` (one record an episode, in order;
+    :func:`summarize_episodes` averages them).
 
     With ``video_path``, the first episode is rendered and written there as an mp4.
     """
@@ -475,7 +521,7 @@ def evaluate_episodes(
     batch["collector", "traj_ids"] = torch.cat(
         [torch.full((len(r),), i) for i, r in enumerate(rollouts)]
     )
-    return episode_metrics(batch, reward)
+    return episode_outcomes(batch, reward)
 
 
 def write_metrics_csv(path, rows: list[dict]) -> None:

@@ -15,8 +15,10 @@ The model trained on the run's task is reused as is; ``task_options`` change the
 time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
 without training; ``planner`` entries replace the run's planner settings (precision, samples,
 noise). Prints the success rate and writes the metrics to
-``<run_dir>/evaluation/<task>_<options>_T<length>_seed<seed>.json`` and, with ``video=true``,
-an mp4 of the first episode beside it.
+``<run_dir>/evaluation/<task>_<options>_T<length>_seed<seed>.json`` (the averages, then under
+``"per_episode"`` each episode's return, length, success, drop, measures and goal, in order: an
+evaluation seed fixes the resets, so two settings compare episode by episode) and, with
+``video=true``, an mp4 of the first episode beside it.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import find_checkpoint, load_weights
-from pddm_torchrl.loop import evaluate_episodes, make_agent
+from pddm_torchrl.loop import evaluate_episodes, make_agent, summarize_episodes
 from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.report import evaluation_name
 
@@ -63,7 +65,7 @@ def main(cfg: DictConfig) -> None:
     name = evaluation_name(task, changes, length, cfg.seed)
     out_dir = run_dir / "evaluation"
     torch.manual_seed(cfg.seed)
-    metrics = evaluate_episodes(
+    outcomes = evaluate_episodes(
         planner,
         task,
         options,
@@ -73,6 +75,7 @@ def main(cfg: DictConfig) -> None:
         reward=reward,
         video_path=out_dir / f"{name}.mp4" if cfg.video else None,
     )
+    metrics = {**summarize_episodes(outcomes), "per_episode": outcomes}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / f"{name}.json").write_text(json.dumps(metrics, indent=2))
     print(

@@ -39,6 +39,7 @@ from pddm_torchrl.loop import (
     make_collector,
     make_random_collector,
     seed_iteration,
+    summarize_episodes,
 )
 from pddm_torchrl.memory import retain_freed_memory
 from pddm_torchrl.models import fit, make_optimizer
@@ -149,17 +150,19 @@ def main(cfg: DictConfig) -> None:
             random_batch = next(random_batches)
             dataset.extend(random_batch.reshape(-1))
         if cfg.eval_episodes or cfg.video:
-            evaluation = evaluate_episodes(
-                planner,
-                task,
-                dict(cfg.task.eval_options),
-                episodes=max(cfg.eval_episodes, 1),
-                episode_length=T,
-                seed=cfg.seed + iteration,
-                reward=reward,
-                video_path=run.run_dir / "videos" / f"iteration_{iteration:03d}.mp4"
-                if cfg.video
-                else None,
+            evaluation = summarize_episodes(
+                evaluate_episodes(
+                    planner,
+                    task,
+                    dict(cfg.task.eval_options),
+                    episodes=max(cfg.eval_episodes, 1),
+                    episode_length=T,
+                    seed=cfg.seed + iteration,
+                    reward=reward,
+                    video_path=run.run_dir / "videos" / f"iteration_{iteration:03d}.mp4"
+                    if cfg.video
+                    else None,
+                )
             )
         metrics = iteration_metrics(
             batch,

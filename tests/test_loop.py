@@ -10,7 +10,13 @@ from tensordict import TensorDict
 
 from pddm_torchrl.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from pddm_torchrl.config import apply_profile, known_tasks, overridden_keys, validate
-from pddm_torchrl.loop import episode_metrics, make_agent, make_buffer
+from pddm_torchrl.loop import (
+    episode_metrics,
+    episode_outcomes,
+    make_agent,
+    make_buffer,
+    summarize_episodes,
+)
 from pddm_torchrl.models import EnsembleDynamics
 from pddm_torchrl.rewards import CUBE_GOALS, CUBE_LAYOUT, VALVE_LAYOUT, CubeReward, ValveReward
 
@@ -219,6 +225,23 @@ def test_episode_metrics_split_success_drops_and_measures_by_goal():
         "original_score/left_90": 0.0,
     }
     assert metrics["goal_reached"] == pytest.approx(2 / 3)
+
+
+def test_episode_outcomes_hold_one_record_per_episode_in_order():
+    episodes = [
+        cube_episode("left_90", yaw=torch.pi / 2, heights=[0.24, 0.10]),  # reached, then dropped
+        cube_episode("down_45", yaw=0.0, heights=[0.24, 0.24, 0.24]),  # missed, pi/4 away
+    ]
+    batch = torch.cat(episodes)
+    batch["collector", "traj_ids"] = torch.tensor([0, 0, 1, 1, 1])
+    outcomes = episode_outcomes(batch, CubeReward())
+    assert [(o["goal"], o["length"], o["success"], o["dropped"]) for o in outcomes] == [
+        ("left_90", 2, False, True),
+        ("down_45", 3, False, False),
+    ]
+    assert [o["goal_reached"] for o in outcomes] == [1.0, 0.0]
+    assert summarize_episodes(outcomes) == episode_metrics(batch, CubeReward())
+    assert summarize_episodes([])["episodes"] == 0
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path):

@@ -1,6 +1,7 @@
 """End-to-end runs of recipes/train.py and recipes/evaluate.py in tiny configurations."""
 
 import fcntl
+import json
 import os
 import pty
 import re
@@ -230,6 +231,12 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
     assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12_seed12345.mp4"
+    metrics = json.loads(video.with_suffix(".json").read_text())
+    episodes = metrics["per_episode"]
+    assert len(episodes) == metrics["episodes"] == 2
+    assert all({"reward", "length", "success", "dropped", "turn90"} <= set(e) for e in episodes)
+    assert metrics["episode_length"] == sum(e["length"] for e in episodes) / 2
+    assert metrics["drop_rate"] == sum(e["dropped"] for e in episodes) / 2
 
 
 def test_a_cube_run_in_the_face_frame_evaluates_in_it(tmp_path):
@@ -246,6 +253,9 @@ def test_a_cube_run_in_the_face_frame_evaluates_in_it(tmp_path):
     assert type(model.frame).__name__ == "CubeFaceFrame"
     result = evaluate(f"run_dir={run_dir}", "episodes=1", "episode_length=5", "video=false")
     assert "success rate" in result.stdout
+    (evaluation,) = (run_dir / "evaluation").glob("*.json")
+    (episode,) = json.loads(evaluation.read_text())["per_episode"]
+    assert episode["goal"] in ("left_90", "right_90")  # the 2-goal set
 
 
 def test_resume_keeps_the_saved_iterations_and_refuses_a_run_in_use(tmp_path):
