@@ -427,6 +427,17 @@ def summarize_episodes(outcomes: list[dict]) -> dict[str, float]:
     ``episodes/<goal>``, ``success_rate/<goal>``, ``drop_rate/<goal>`` and ``<measure>/<goal>``
     give the episodes of each goal, in goal-name order. Without an episode every average is
     ``nan``.
+
+    Examples:
+        >>> outcomes = [
+        ...     {"reward": -5.0, "length": 100, "success": True, "dropped": False,
+        ...      "goal": "left_90"},
+        ...     {"reward": -9.0, "length": 20, "success": False, "dropped": True,
+        ...      "goal": "right_90"},
+        ... ]
+        >>> metrics = summarize_episodes(outcomes)
+        >>> metrics["success_rate"], metrics["episode_length"], metrics["drop_rate/right_90"]
+        (0.5, 60.0, 1.0)
     """
     if not outcomes:
         return {"episodes": 0, **dict.fromkeys(sorted(_AVERAGES), math.nan)}
