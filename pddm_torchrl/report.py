@@ -182,17 +182,17 @@ def plot_runs(
     return out
 
 
-def evaluation_name(task: str, changes: dict, length: int, seed: int) -> str:
+def evaluation_name(task: str, changes: dict, length: int, episodes: int, seed: int) -> str:
     """The stem of an evaluation's or a diagnosis' files: the task, each changed setting,
-    the episode length and the seed, so that runs with other settings or resets sit beside
-    each other instead of overwriting each other.
+    the episode length, the number of episodes and the seed, so that runs with other
+    settings, resets or sample sizes sit beside each other instead of overwriting each other.
 
     Examples:
-        >>> evaluation_name("cube", {"goals": "right_90", "gamma": 10}, 100, 12345)
-        'cube_goals-right_90_gamma-10_T100_seed12345'
+        >>> evaluation_name("cube", {"goals": "right_90", "gamma": 10}, 100, 30, 12345)
+        'cube_goals-right_90_gamma-10_T100_E30_seed12345'
     """
     settings = [f"{key}-{value}" for key, value in changes.items()]
-    return "_".join([task, *settings, f"T{length}", f"seed{seed}"])
+    return "_".join([task, *settings, f"T{length}", f"E{episodes}", f"seed{seed}"])
 
 
 def duration(seconds: float) -> str:

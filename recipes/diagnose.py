@@ -17,8 +17,9 @@ their disagreement per observation block and horizon step. With MPPI, the effect
 ``1 / sum_k w_k^2`` of each step's weights is read from the weights the planner computed for its
 candidates (:func:`~pddm_torchrl.diagnostics.recorded_weights`).
 
-Writes into ``<run_dir>/diagnostics/``, under ``<task>_<options>_T<length>_seed<seed>`` (the
-task's options and the planner's changes, as evaluate.py names its files):
+Writes into ``<run_dir>/diagnostics/``, under
+``<task>_<options>_T<length>_E<episodes>_seed<seed>`` (the task's options and the planner's
+changes, as evaluate.py names its files):
 
 - ``..._error.csv``: ``block, horizon_step, error, disagreement``, one row per block and step
   ``1..H``, each the mean over all control steps of all episodes;
@@ -158,7 +159,7 @@ def main(cfg: DictConfig) -> None:
     error = torch.stack(errors).mean(0)  # [H, F]
     disagreement = torch.stack(spreads).mean(0)
 
-    name = evaluation_name(task, {**options, **cfg.planner}, length, cfg.seed)
+    name = evaluation_name(task, {**options, **cfg.planner}, length, cfg.episodes, cfg.seed)
     out_dir = run_dir / "diagnostics"
     out_dir.mkdir(exist_ok=True)
     with open(out_dir / f"{name}_error.csv", "w", newline="") as file:

@@ -15,10 +15,10 @@ The model trained on the run's task is reused as is; ``task_options`` change the
 time (baoding ``direction=cw`` turns the targets clockwise), so the same model is repurposed
 without training; ``planner`` entries replace the run's planner settings (precision, samples,
 noise). Prints the success rate and writes the metrics to
-``<run_dir>/evaluation/<task>_<options>_T<length>_seed<seed>.json`` (the averages, then under
-``"per_episode"`` each episode's return, length, success, drop, measures and goal, in order: an
-evaluation seed fixes the resets, so two settings compare episode by episode) and, with
-``video=true``, an mp4 of the first episode beside it.
+``<run_dir>/evaluation/<task>_<options>_T<length>_E<episodes>_seed<seed>.json`` (the averages,
+then under ``"per_episode"`` each episode's return, length, success, drop, measures and goal, in
+order: an evaluation seed fixes the resets, so two settings compare episode by episode) and,
+with ``video=true``, an mp4 of the first episode beside it.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def main(cfg: DictConfig) -> None:
         model.load_state_dict(load_weights(checkpoint / "model.pt"))
     length = cfg.episode_length or run.task.rollout_length
     changes = {**options, **cfg.planner}
-    name = evaluation_name(task, changes, length, cfg.seed)
+    name = evaluation_name(task, changes, length, cfg.episodes, cfg.seed)
     out_dir = run_dir / "evaluation"
     torch.manual_seed(cfg.seed)
     outcomes = evaluate_episodes(

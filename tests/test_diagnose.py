@@ -53,7 +53,7 @@ def test_diagnose_writes_errors_per_block_and_horizon_step(diagnosed_run):
     run_dir, stdout = diagnosed_run
     planner = OmegaConf.load(run_dir / "checkpoint" / "config.yaml").planner
     out_dir = run_dir / "diagnostics"
-    name = f"valve_T{EPISODE_LENGTH}_seed12345"  # conf/diagnose.yaml's seed
+    name = f"valve_T{EPISODE_LENGTH}_E1_seed12345"  # conf/diagnose.yaml's seed
     assert (out_dir / f"{name}.png").stat().st_size > 0
     rows = read_csv(out_dir / f"{name}_error.csv")
     blocks = make_reward("valve").layout.names
@@ -79,7 +79,7 @@ def test_task_options_are_merged_and_name_the_files(diagnosed_run):
     result = run(
         "recipes/diagnose.py", f"run_dir={run_dir}", option, f"episode_length={EPISODE_LENGTH}"
     )
-    name = f"valve_max_joint_speed-2.5_T{EPISODE_LENGTH}_seed12345"
+    name = f"valve_max_joint_speed-2.5_T{EPISODE_LENGTH}_E1_seed12345"
     assert f"{name}: {EPISODE_LENGTH} control steps" in result.stdout
     assert (run_dir / "diagnostics" / f"{name}_error.csv").stat().st_size > 0
 

@@ -230,7 +230,7 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     assert "success rate" in result.stdout
     (video,) = (run_dir / "evaluation").glob("*.mp4")
     assert video.stat().st_size > 0
-    assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12_seed12345.mp4"
+    assert video.name == "baoding_direction-cw_model_dtype-bfloat16_T12_E2_seed12345.mp4"
     metrics = json.loads(video.with_suffix(".json").read_text())
     episodes = metrics["per_episode"]
     assert len(episodes) == metrics["episodes"] == 2
@@ -354,4 +354,4 @@ def test_evaluate_the_simulator_without_a_run(tmp_path):
         capture_output=True,
         timeout=300,
     )
-    assert list((run_dir / "evaluation").glob("valve_*T3_seed12345.json"))
+    assert list((run_dir / "evaluation").glob("valve_*T3_E1_seed12345.json"))
