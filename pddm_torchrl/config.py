@@ -310,3 +310,18 @@ def validate_evaluation(cfg: DictConfig) -> None:
     _integer(cfg, "episodes")
     if cfg.episode_length is not None:
         _integer(cfg, "episode_length")
+
+
+def evaluation_options(run: DictConfig, task_options) -> dict:
+    """The task options of an evaluation or a diagnosis of a training run: the run's
+    ``task.eval_options`` with ``task_options`` (the recipe's ``+task_options.<key>=``)
+    merged over them.
+
+    Examples:
+        >>> from omegaconf import OmegaConf
+        >>> run = OmegaConf.create({"task": {"options": {"num_goals": 2},
+        ...                                  "eval_options": "${.options}"}})
+        >>> evaluation_options(run, {"goals": "right_90"})
+        {'num_goals': 2, 'goals': 'right_90'}
+    """
+    return {**OmegaConf.to_container(run.task.eval_options, resolve=True), **task_options}

@@ -51,6 +51,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from pddm_torchrl.checkpoint import find_checkpoint, load_weights
+from pddm_torchrl.config import evaluation_options
 from pddm_torchrl.diagnostics import (
     block_errors,
     effective_sample_size,
@@ -105,7 +106,7 @@ def main(cfg: DictConfig) -> None:
     run = OmegaConf.load(checkpoint / "config.yaml")
     run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
-    options = {**OmegaConf.to_container(run.task.eval_options, resolve=True), **cfg.task_options}
+    options = evaluation_options(run, cfg.task_options)
     reward, model, planner = make_agent(run, task, options)
     if not isinstance(model, EnsembleDynamics):
         raise ValueError(f"{run_dir} plans with the simulator: there is no learned model.")

@@ -56,7 +56,7 @@ def main(cfg: DictConfig) -> None:
         run = OmegaConf.load(checkpoint / "config.yaml")
     run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
-    options = {**run.task.eval_options, **cfg.task_options}
+    options = configuration.evaluation_options(run, cfg.task_options)
     reward, model, planner = make_agent(run, task, options)
     if not simulator:
         model.load_state_dict(load_weights(checkpoint / "model.pt"))
