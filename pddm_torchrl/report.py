@@ -58,11 +58,34 @@ SHARES = {
 RECIPES = pathlib.Path(__file__).resolve().parents[1] / "recipes"
 
 
-def read_metrics(run_dir: str | pathlib.Path) -> dict[str, list[float]]:
-    """The columns of ``run_dir/metrics.csv`` as lists of floats.
+def metrics_path(run: str | pathlib.Path) -> pathlib.Path:
+    """The metrics file of ``run``: a training run directory's ``metrics.csv``, or ``run``
+    itself where it is a CSV file (a run's metrics kept elsewhere, as under ``docs/runs/``).
 
     Raises:
-        FileNotFoundError: if ``run_dir`` holds no ``metrics.csv``.
+        FileNotFoundError: if ``run`` is neither a CSV file nor a folder with a ``metrics.csv``.
+
+    Examples:
+        >>> import pathlib, tempfile
+        >>> run = pathlib.Path(tempfile.mkdtemp())
+        >>> (run / "metrics.csv").touch()
+        >>> metrics_path(run) == metrics_path(run / "metrics.csv") == run / "metrics.csv"
+        True
+    """
+    run = pathlib.Path(run)
+    path = run if run.suffix == ".csv" else run / "metrics.csv"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{run} is neither a training run directory with a metrics.csv nor a CSV file."
+        )
+    return path
+
+
+def read_metrics(run: str | pathlib.Path) -> dict[str, list[float]]:
+    """The columns of a run's metrics (:func:`metrics_path`) as lists of floats.
+
+    Raises:
+        FileNotFoundError: if ``run`` is neither a CSV file nor a folder with a ``metrics.csv``.
 
     Examples:
         >>> import pathlib, tempfile
@@ -71,11 +94,10 @@ def read_metrics(run_dir: str | pathlib.Path) -> dict[str, list[float]]:
         >>> write_metrics_csv(run / "metrics.csv", [{"env_steps": 10, "success_rate": 0.5}])
         >>> read_metrics(run)
         {'env_steps': [10.0], 'success_rate': [0.5]}
+        >>> read_metrics(run / "metrics.csv") == read_metrics(run)
+        True
     """
-    path = pathlib.Path(run_dir) / "metrics.csv"
-    if not path.is_file():
-        raise FileNotFoundError(f"{run_dir} has no metrics.csv: is it a training run directory?")
-    with open(path) as file:
+    with open(metrics_path(run)) as file:
         rows = list(csv.DictReader(file))
     return {key: [float(row[key]) for row in rows] for key in rows[0]} if rows else {}
 
@@ -112,10 +134,11 @@ def panel_lines(metrics: dict[str, list[float]], panel: str) -> dict[str, list[f
 
 
 def plot_runs(
-    run_dirs: list[str | pathlib.Path],
+    runs: list[str | pathlib.Path],
     out: str | pathlib.Path,
     title: str | None = None,
     panels: tuple[str, ...] = DEFAULT_PANELS,
+    labels: list[str] | None = None,
 ) -> pathlib.Path:
     """Draw one panel per metric against env steps, one line per run, into the image ``out``.
 
@@ -123,18 +146,21 @@ def plot_runs(
     it runs headless and inside notebooks alike.
 
     Args:
-        run_dirs (list of paths): training run directories, each with a ``metrics.csv``.
+        runs (list of paths): training run directories, each with a ``metrics.csv``, or
+            metrics CSV files (:func:`metrics_path`).
         out (path): the image to write (PNG, or any format matplotlib infers from the suffix);
             its folder is created.
         title (str, optional): the figure's title.
         panels (tuple of str): metrics of :data:`PANELS`. Defaults to :data:`DEFAULT_PANELS`.
+        labels (list of str, optional): the legend's name of each run, in the order of
+            ``runs``. Defaults to each run directory's name (a CSV file's stem).
 
     Returns:
         pathlib.Path: ``out``.
 
     Raises:
-        ValueError: for a panel not in :data:`PANELS`.
-        KeyError: for a run whose ``metrics.csv`` lacks a panel's column.
+        ValueError: for a panel not in :data:`PANELS`, or ``labels`` not one per run.
+        KeyError: for a run whose metrics lack a panel's column.
 
     Examples:
         >>> import pathlib, tempfile
@@ -151,18 +177,23 @@ def plot_runs(
     unknown = sorted(set(panels) - set(PANELS))
     if unknown:
         raise ValueError(f"Unknown panels {unknown}; choose from {list(PANELS)}.")
+    runs = [pathlib.Path(run) for run in runs]
+    if labels is None:
+        labels = [run.stem if run.suffix == ".csv" else run.name for run in runs]
+    if len(labels) != len(runs):
+        raise ValueError(f"Got {len(labels)} labels for {len(runs)} runs; give one per run.")
     figure = Figure(figsize=(5 * len(panels), 3.6))
     axes = figure.subplots(1, len(panels), squeeze=False)[0]
-    several = len(run_dirs) > 1
-    for run_dir in map(pathlib.Path, run_dirs):
-        metrics = read_metrics(run_dir)
+    several = len(runs) > 1
+    for run, name in zip(runs, labels, strict=True):
+        metrics = read_metrics(run)
         for axis, key in zip(axes, panels, strict=True):
             try:
                 lines = panel_lines(metrics, key)
             except KeyError as error:
-                raise KeyError(f"{run_dir}/metrics.csv: {error.args[0]}.") from None
+                raise KeyError(f"{metrics_path(run)}: {error.args[0]}.") from None
             for goal, values in lines.items():
-                label = ": ".join(filter(None, (run_dir.name if several or not goal else "", goal)))
+                label = ": ".join(filter(None, (name if several or not goal else "", goal)))
                 axis.plot(metrics["env_steps"], values, marker="o", label=label)
     for axis, key in zip(axes, panels, strict=True):
         if key in GOAL_PANELS:

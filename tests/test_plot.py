@@ -79,6 +79,35 @@ def test_the_recipe_plots_through_the_package(tmp_path):
     assert out.read_bytes()[:8] == PNG
 
 
+def test_metrics_csv_files_plot_under_their_labels(tmp_path):
+    kept = tmp_path / "docs"
+    kept.mkdir()
+    for name in ("a", "b"):
+        (kept / f"{name}.csv").write_bytes((fake_run(tmp_path / name) / "metrics.csv").read_bytes())
+    csvs = [kept / "a.csv", kept / "b.csv"]
+    assert read_metrics(csvs[0]) == read_metrics(tmp_path / "a")
+    with pytest.raises(ValueError, match="Got 1 labels for 2 runs"):
+        plot_runs(csvs, tmp_path / "x.png", labels=["seed 0"])
+    with pytest.raises(FileNotFoundError, match="neither a training run directory"):
+        plot_runs([kept / "c.csv"], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
+    out = plot_runs(csvs, tmp_path / "y.png", labels=["seed 0", "seed 1"])
+    assert out.read_bytes()[:8] == PNG
+
+
+def test_the_recipe_names_a_label_count_that_does_not_match(tmp_path):
+    runs = [str(fake_run(tmp_path / "a") / "metrics.csv"), str(fake_run(tmp_path / "b"))]
+    out = tmp_path / "curve.png"
+    command = [sys.executable, "recipes/plot.py", *runs, "--out", str(out), "--labels"]
+    refused = subprocess.run(
+        [*command, "only one"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert refused.returncode == 2 and "Got 1 labels for 2 runs" in refused.stderr
+    assert not out.exists()
+    subprocess.run([*command, "a", "b"], cwd=ROOT, check=True, capture_output=True, timeout=120)
+    assert out.read_bytes()[:8] == PNG
+
+
 def test_summary_skips_nan_success_and_names_the_files():
     rows = [
         {"iteration": 1, "env_steps": 10, "success_rate": float("nan")},
