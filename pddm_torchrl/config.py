@@ -13,7 +13,7 @@ import inspect
 import math
 import pathlib
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torchrl.data import Bounded
@@ -312,7 +312,7 @@ def validate_evaluation(cfg: DictConfig) -> None:
         _integer(cfg, "episode_length")
 
 
-def evaluation_options(run: DictConfig, task_options) -> dict:
+def evaluation_options(run: DictConfig, task_options: Mapping[str, object]) -> dict:
     """The task options of an evaluation or a diagnosis of a training run: the run's
     ``task.eval_options`` with ``task_options`` (the recipe's ``+task_options.<key>=``)
     merged over them.

@@ -13,6 +13,7 @@ import os
 import pathlib
 import shlex
 import sys
+from collections.abc import Mapping
 
 #: The episode metrics of the collected episodes, with their axis labels.
 EPISODE_PANELS = {
@@ -213,16 +214,32 @@ def plot_runs(
     return out
 
 
-def evaluation_name(task: str, changes: dict, length: int, episodes: int, seed: int) -> str:
-    """The stem of an evaluation's or a diagnosis' files: the task, each changed setting,
-    the episode length, the number of episodes and the seed, so that runs with other
-    settings, resets or sample sizes sit beside each other instead of overwriting each other.
+def evaluation_name(
+    task: str,
+    options: Mapping[str, object],
+    planner: Mapping[str, object],
+    length: int,
+    episodes: int,
+    seed: int,
+) -> str:
+    """The stem of an evaluation's or a diagnosis' files: the task, each task option, each
+    planner setting changed on the command line, the episode length, the number of episodes
+    and the seed, so that runs with other settings, resets or sample sizes sit beside each
+    other instead of overwriting each other.
+
+    Args:
+        task (str): the task's name.
+        options (mapping): the evaluation's task options (``config.evaluation_options``).
+        planner (mapping): the recipe's ``planner.<key>=`` overrides.
+        length (int): the episode length.
+        episodes (int): the number of episodes.
+        seed (int): the evaluation's seed.
 
     Examples:
-        >>> evaluation_name("cube", {"goals": "right_90", "gamma": 10}, 100, 30, 12345)
+        >>> evaluation_name("cube", {"goals": "right_90"}, {"gamma": 10}, 100, 30, 12345)
         'cube_goals-right_90_gamma-10_T100_E30_seed12345'
     """
-    settings = [f"{key}-{value}" for key, value in changes.items()]
+    settings = [f"{key}-{value}" for key, value in {**options, **planner}.items()]
     return "_".join([task, *settings, f"T{length}", f"E{episodes}", f"seed{seed}"])
 
 

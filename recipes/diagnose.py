@@ -50,8 +50,8 @@ import matplotlib
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from pddm_torchrl import config as configuration
 from pddm_torchrl.checkpoint import find_checkpoint, load_weights
-from pddm_torchrl.config import evaluation_options
 from pddm_torchrl.diagnostics import (
     block_errors,
     effective_sample_size,
@@ -106,7 +106,7 @@ def main(cfg: DictConfig) -> None:
     run = OmegaConf.load(checkpoint / "config.yaml")
     run.planner = OmegaConf.merge(run.planner, cfg.planner)
     task = run.task.name
-    options = evaluation_options(run, cfg.task_options)
+    options = configuration.evaluation_options(run, cfg.task_options)
     reward, model, planner = make_agent(run, task, options)
     if not isinstance(model, EnsembleDynamics):
         raise ValueError(f"{run_dir} plans with the simulator: there is no learned model.")
@@ -160,7 +160,7 @@ def main(cfg: DictConfig) -> None:
     error = torch.stack(errors).mean(0)  # [H, F]
     disagreement = torch.stack(spreads).mean(0)
 
-    name = evaluation_name(task, {**options, **cfg.planner}, length, cfg.episodes, cfg.seed)
+    name = evaluation_name(task, options, cfg.planner, length, cfg.episodes, cfg.seed)
     out_dir = run_dir / "diagnostics"
     out_dir.mkdir(exist_ok=True)
     with open(out_dir / f"{name}_error.csv", "w", newline="") as file:

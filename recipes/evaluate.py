@@ -61,8 +61,7 @@ def main(cfg: DictConfig) -> None:
     if not simulator:
         model.load_state_dict(load_weights(checkpoint / "model.pt"))
     length = cfg.episode_length or run.task.rollout_length
-    changes = {**options, **cfg.planner}
-    name = evaluation_name(task, changes, length, cfg.episodes, cfg.seed)
+    name = evaluation_name(task, options, cfg.planner, length, cfg.episodes, cfg.seed)
     out_dir = run_dir / "evaluation"
     torch.manual_seed(cfg.seed)
     outcomes = evaluate_episodes(
