@@ -180,7 +180,7 @@ def plot_runs(
         raise ValueError(f"Unknown panels {unknown}; choose from {list(PANELS)}.")
     runs = [pathlib.Path(run) for run in runs]
     if labels is None:
-        labels = [run.stem if run.suffix == ".csv" else run.name for run in runs]
+        labels = [run.name.removesuffix(".csv") for run in runs]
     if len(labels) != len(runs):
         raise ValueError(f"Got {len(labels)} labels for {len(runs)} runs; give one per run.")
     figure = Figure(figsize=(5 * len(panels), 3.6))
