@@ -3,7 +3,7 @@ against env steps.
 
     python recipes/plot.py runs/valve/<run_a> runs/valve/<run_b> --out docs/valve_curve.png
     python recipes/plot.py runs/baoding/<run> --panels episode_reward episode_length drop_rate
-    python recipes/plot.py runs/baoding/<run> docs/runs/baoding_seed1.csv --labels mine ours
+    python recipes/plot.py runs/baoding/<run> docs/runs/baoding_seed1.csv --labels mine "seed 1"
 
 Each run, a run directory or a metrics CSV kept elsewhere, contributes one line per panel,
 named by ``--labels`` or else by the directory's name or the file's stem
