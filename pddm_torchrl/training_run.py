@@ -97,6 +97,22 @@ def iteration_metrics(
     return metrics
 
 
+def _add_newer_keys(saved: DictConfig, current: DictConfig) -> None:
+    """Give ``saved`` (a run's config) every key of ``current`` it lacks, in place: the
+    top-level settings and the keys of each group made of the same choice (same ``name``, e.g.
+    ``model.rollout_steps`` for a run of ``model=ensemble`` saved before the key existed)."""
+    for key in current.keys():
+        if key not in saved:
+            saved[key] = current[key]
+        elif (
+            isinstance(saved[key], DictConfig)
+            and isinstance(current[key], DictConfig)
+            and "name" in current[key]
+            and saved[key].get("name") == current[key].name
+        ):
+            _add_newer_keys(saved[key], current[key])
+
+
 class TrainingRun:
     """A training run's directory and state, from its first checkpoint to its report.
 
@@ -149,8 +165,8 @@ class TrainingRun:
         picks that run. Either must have trained the same ``task.name`` and ``task.options``.
         A resumed run keeps its saved config (the other settings of the command line are
         ignored), except ``iterations`` where ``command_line`` sets it (a run can be extended)
-        and the process setting ``retain_freed_memory``; top-level settings newer than the run
-        take their current values. Nothing is written.
+        and the process setting ``retain_freed_memory``; settings newer than the run take their
+        current values (:func:`_add_newer_keys`). Nothing is written.
         """
         if cfg.resume is False:
             return cls(cfg.run_dir, cfg, resuming=False, task=task)
@@ -170,8 +186,7 @@ class TrainingRun:
         if "iterations" in configuration.overridden_keys(command_line):
             saved.iterations = cfg.iterations
         saved.retain_freed_memory = cfg.retain_freed_memory
-        for key in cfg.keys() - saved.keys():
-            saved[key] = cfg[key]
+        _add_newer_keys(saved, cfg)
         configuration.validate(saved)
         return cls(run_dir, saved, resuming=True, task=task)
 

@@ -18,6 +18,7 @@ from recipe_runs import ROOT, evaluate, read_metrics, train, train_then_sigkill
 
 from pddm_torchrl.checkpoint import find_checkpoint
 from pddm_torchrl.loop import make_agent
+from pddm_torchrl.training_run import _add_newer_keys
 
 TINY_TASKS = ["valve", "cube", "cube8", "handwriting", "handwriting_arbitrary", "baoding"]
 
@@ -275,6 +276,27 @@ def test_resume_keeps_the_saved_iterations_and_refuses_a_run_in_use(tmp_path):
     assert [int(row["iteration"]) for row in read_metrics(run_dir)] == [1, 2]
     state = torch.load(find_checkpoint(run_dir) / "state.pt", weights_only=True)
     assert state["iteration"] == 2
+
+
+def test_a_resumed_run_takes_the_settings_newer_than_it_of_the_same_choices_only():
+    saved = OmegaConf.create(
+        {"seed": 3, "model": {"name": "ensemble", "epochs": 40}, "planner": {"name": "mppi"}}
+    )
+    current = OmegaConf.create(
+        {
+            "seed": 0,
+            "video": False,
+            "model": {"name": "ensemble", "epochs": 5, "rollout_steps": 1},
+            "planner": {"name": "cem", "num_elites": 20},
+        }
+    )
+    _add_newer_keys(saved, current)
+    assert OmegaConf.to_container(saved) == {
+        "seed": 3,
+        "model": {"name": "ensemble", "epochs": 40, "rollout_steps": 1},
+        "planner": {"name": "mppi"},  # another planner: none of cem's keys
+        "video": False,
+    }
 
 
 def test_resume_never_takes_a_run_of_another_variant_of_the_task(tmp_path):
