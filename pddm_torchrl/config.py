@@ -266,6 +266,10 @@ def _validate_model(cfg: DictConfig) -> None:
             _boolean(cfg, f"model.{key}")
     if "ensemble_size" in model:
         _integer(cfg, "model.ensemble_size")
+    if "rollout_steps" in model:
+        _integer(cfg, "model.rollout_steps")
+    if "rollout_epochs" in model:
+        _integer(cfg, "model.rollout_epochs", allow_zero=True)
     if "nthread" in model:
         _integer(cfg, "model.nthread", allow_zero=True)
     if "hidden_sizes" in model and not (

@@ -92,6 +92,8 @@ def main(cfg: DictConfig) -> None:
             validation_fraction=cfg.model.validation_fraction,
             augment=make_augmentation(cfg.model.augment, task),
             compute_dtype=compute_dtype("model.fit_dtype", cfg.model.fit_dtype),
+            rollout_steps=cfg.model.rollout_steps,
+            rollout_epochs=cfg.model.rollout_epochs,
         )
     # line 2: initialize an empty dataset D.
     dataset = make_buffer(capacity=cfg.buffer_size)

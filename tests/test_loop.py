@@ -125,6 +125,8 @@ def test_profile_applies_except_where_the_command_line_spoke():
         ("model.lr", float("inf"), r"model.lr must be a finite number in \(0.0, inf\)"),
         ("model.validation_fraction", 1.0, r"validation_fraction must be .* in \[0.0, 1.0\)"),
         ("model.warm_start", "no", "model.warm_start must be true or false"),
+        ("model.rollout_steps", 0, "model.rollout_steps must be a positive integer"),
+        ("model.rollout_epochs", -1, "model.rollout_epochs must be a non-negative integer"),
         ("model.fit_dtype", "int8", "model.fit_dtype must be one of"),
         ("collector.name", "async", r"Unknown collector.name 'async'; accepted .*'multi_sync'"),
         ("collector.workers", 2, r"unknown collector key\(s\) \['workers'\] for collector"),

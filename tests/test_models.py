@@ -19,6 +19,7 @@ from pddm_torchrl.models import (
     Normalizer,
     SymmetryAugmentation,
     fit,
+    rollout_windows,
 )
 from pddm_torchrl.models.ensemble import MIN_CHUNK_ROWS, balanced_row_chunks
 
@@ -590,6 +591,8 @@ def test_diverging_fit_raises_naming_the_epoch(corrupt, epoch):
         ({"epochs": 0}, "epochs"),
         ({"epochs": 1, "batch_size": 0}, "batch_size"),
         ({"epochs": 1, "validation_fraction": 1.0}, r"\[0.0, 1.0\)"),
+        ({"epochs": 1, "rollout_steps": 0}, "rollout_steps must be a positive integer"),
+        ({"epochs": 1, "rollout_epochs": -1}, "rollout_epochs must be a non-negative integer"),
     ],
 )
 def test_fit_rejects_bad_arguments(kwargs, match):
@@ -671,6 +674,118 @@ def test_learned_variance():
     assert (log_variance <= model.max_log_variance[:, None]).all()
     assert (log_variance >= model.min_log_variance[:, None]).all()
     assert model.predict(rows["observation"][:10], rows["action"][:10]).shape == (E, 10, D)
+
+
+# ---- multi-step fitting ----
+
+
+def trajectories(step, num_trajectories: int, length: int, seed: int = 0) -> TensorDict:
+    """Rows of ``num_trajectories`` rollouts of ``length`` steps each, stored one after the
+    other as a collector writes them: starts ``s_0 ~ N(0, 1)``, actions ``U(-1, 1)``."""
+    generator = torch.Generator().manual_seed(seed)
+    observations, actions, next_observations = [], [], []
+    for _ in range(num_trajectories):
+        state = torch.randn(D, generator=generator)
+        for _ in range(length):
+            action = 2 * torch.rand(A, generator=generator) - 1
+            next_state = step(state, action)
+            observations.append(state)
+            actions.append(action)
+            next_observations.append(next_state)
+            state = next_state
+    return TensorDict(
+        {
+            "observation": torch.stack(observations),
+            "action": torch.stack(actions),
+            ("next", "observation"): torch.stack(next_observations),
+        },
+        batch_size=[len(observations)],
+    )
+
+
+def open_loop_error(model: EnsembleDynamics, rows: TensorDict, steps: int) -> float:
+    """RMSE of the members' mean after ``steps`` open-loop steps along every window."""
+    windows = rollout_windows(rows["observation"], rows["next", "observation"], steps)
+    state = rows["observation"][windows[:, 0]]
+    with torch.no_grad():
+        for k in range(steps):
+            action = rows["action"][windows[:, k]]
+            state = model.predict(state, action)
+    truth = rows["next", "observation"][windows[:, -1]]
+    return float((state.mean(0) - truth).pow(2).mean().sqrt())
+
+
+def test_rollout_windows_chain_the_rows_of_each_trajectory():
+    rows = trajectories(linear_system(), num_trajectories=4, length=6)
+    observation, next_observation = rows["observation"], rows["next", "observation"]
+    windows = rollout_windows(observation, next_observation, 3)
+    assert windows.shape == (4 * (6 - 2), 3)  # none across the 3 resets
+    torch.testing.assert_close(observation[windows[:, 1:]], next_observation[windows[:, :-1]])
+    assert rollout_windows(observation, next_observation, 1).shape == (24, 1)
+    assert rollout_windows(observation, next_observation, 7).shape == (0, 7)
+
+
+def test_rollout_loss_of_one_step_is_the_loss():
+    model = with_random_statistics(make_model())
+    rows = transitions(nonlinear_system, 40)
+    one_step = [rows["observation"], rows["action"], rows["next", "observation"]]
+    torch.testing.assert_close(
+        model.rollout_loss(*(tensor[None, :, None] for tensor in one_step)),
+        model.loss(*(tensor[None] for tensor in one_step)),
+    )
+
+
+def test_rollout_loss_scores_each_members_own_prediction():
+    model = with_random_statistics(make_model())
+    rows = trajectories(nonlinear_system, num_trajectories=5, length=4)
+    windows = rollout_windows(rows["observation"], rows["next", "observation"], 3)
+    observation, action, next_observation = (
+        rows[key][windows][None] for key in ("observation", "action", ("next", "observation"))
+    )
+    expected = []
+    for member in range(E):
+        state, total = observation[0, :, 0], 0.0
+        for k in range(3):
+            total = (
+                total
+                + model.loss(
+                    state[None].expand(E, -1, -1), action[:, :, k], next_observation[:, :, k]
+                )[member]
+            )
+            state = looped_prediction(model, state, action[0, :, k], member)
+        expected.append(total / 3)
+    torch.testing.assert_close(
+        model.rollout_loss(observation, action, next_observation), torch.stack(expected)
+    )
+
+
+def test_multistep_epochs_lower_the_open_loop_error():
+    rows = trajectories(nonlinear_system, num_trajectories=60, length=20)
+    held_out = trajectories(nonlinear_system, num_trajectories=20, length=20, seed=1)
+    model = make_model(hidden_sizes=(64, 64))
+    fit(model, rows, epochs=5, batch_size=100, progress=False)
+    before = open_loop_error(model, held_out, 5)
+    losses = fit(
+        model,
+        rows,
+        epochs=1,
+        batch_size=100,
+        warm_start=True,
+        progress=False,
+        rollout_steps=5,
+        rollout_epochs=10,
+    )
+    assert losses["train_loss"].shape == losses["validation_loss"].shape == (11, E)
+    assert torch.isfinite(losses["validation_loss"]).all()
+    assert (losses["train_loss"][-1] < losses["train_loss"][1]).all()  # the 5-step loss fell
+    assert open_loop_error(model, held_out, 5) < before
+
+
+def test_multistep_epochs_need_consecutive_transitions():
+    rows = trajectories(linear_system(), num_trajectories=10, length=10)
+    shuffled = rows[torch.randperm(rows.shape[0])]
+    with pytest.raises(ValueError, match="rollout_steps=3 consecutive training transitions"):
+        fit(make_model(), shuffled, epochs=1, rollout_steps=3, rollout_epochs=1, progress=False)
 
 
 # ---- checkpoints and TorchRL data ----

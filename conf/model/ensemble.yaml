@@ -9,6 +9,10 @@ batch_size: 500
 lr: 1.0e-3
 fit_dtype: null            # null (float32) or bfloat16 (autocast matmuls, float32 weights)
 warm_start: false           # the paper retrains from scratch each iteration (its ablation: little difference)
+# Not in the paper: after the epochs, rollout_epochs more of the multi-step loss over windows of
+# rollout_steps consecutive transitions (EnsembleDynamics.rollout_loss); 0 fits one step only
+rollout_steps: 1
+rollout_epochs: 0
 validation_fraction: 0.1
 augment: ${oc.select:task.augment,null}  # null; baoding: swap_balls (on in task/baoding.yaml); cube: cube_turns_z or cube_turns_zx (pddm_torchrl.loop.make_augmentation)
 frame: ${oc.select:task.frame,null}  # null; cube: cube_faces (on in task/cube.yaml), fit and predict in the frame of the cube's nearest face (pddm_torchrl.loop.make_frame)

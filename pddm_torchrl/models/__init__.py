@@ -12,6 +12,7 @@ from pddm_torchrl.models.fit import (
     evaluate,
     fit,
     make_optimizer,
+    rollout_windows,
     train_epoch,
 )
 from pddm_torchrl.models.normalizer import Normalizer
@@ -35,6 +36,7 @@ __all__ = [
     "fit",
     "make_optimizer",
     "physics_state",
+    "rollout_windows",
     "train_epoch",
     "with_physics_state",
 ]

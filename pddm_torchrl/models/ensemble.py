@@ -616,6 +616,44 @@ class EnsembleDynamics(_EnsembleInterface):
         bound_gap = (self.max_log_variance - self.min_log_variance).sum(1)
         return nll + 0.01 * bound_gap
 
+    def rollout_loss(
+        self, observation: torch.Tensor, action: torch.Tensor, next_observation: torch.Tensor
+    ) -> torch.Tensor:
+        """Per-member multi-step loss along windows of ``K`` consecutive transitions (not in
+        the paper, which fits one step).
+
+        Each member starts from the window's first true state and follows its own predictions
+        with the recorded actions; step ``k`` scores :meth:`loss` of the member's predicted
+        state ``s_hat_k`` (``s_hat_0 = s_0``) against the true ``s_{k+1}``, so the target is the
+        delta that brings the member's own drifted state back to the data. The loss is the mean
+        over the ``K`` steps, and gradients flow through the rollout.
+
+        Args:
+            observation (Tensor): the window's states ``s_0..s_{K-1}``, ``[E or 1, *B, K, D]``
+                (only ``s_0`` is read).
+            action (Tensor): ``a_0..a_{K-1}``, ``[E or 1, *B, K, A]``.
+            next_observation (Tensor): ``s_1..s_K``, ``[E or 1, *B, K, D]``.
+
+        Returns:
+            Tensor: shape ``[E]``, one loss per member; with ``K = 1`` it is :meth:`loss`.
+        """
+        state = observation[..., 0, :]
+        losses = []
+        for step_action, step_next in zip(
+            action.unbind(-2), next_observation.unbind(-2), strict=True
+        ):
+            losses.append(self.loss(state, step_action, step_next))
+            state = self._member_step(state, step_action)
+        return torch.stack(losses).mean(0)
+
+    def _member_step(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """One predicted step of each member from its own state, in and out of the model's
+        frame: observation ``[E or 1, *B, D]``, action ``[E or 1, *B, A]`` -> ``[E, *B, D]``."""
+        if self.frame is None:
+            return self._predict(observation, action)
+        canonical, frame = self.frame.canonicalize(observation)
+        return self.frame.restore(self._predict(canonical, action), frame)
+
 
 def _entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
     value = tensordict.get(key, None)

@@ -101,6 +101,8 @@ def fit(
     generator: torch.Generator | None = None,
     progress: bool = True,
     compute_dtype: torch.dtype | None = None,
+    rollout_steps: int = 1,
+    rollout_epochs: int = 0,
 ) -> TensorDictBase:
     """Fit every member of ``model`` to the transitions in ``data`` (paper, Algorithm 1 and
     appendix: MSE on normalized deltas, Adam with learning rate ``1e-3``, batches of 500).
@@ -115,6 +117,13 @@ def fit(
     see different minibatches (the paper's ensemble); all members take each gradient step in one
     vectorized computation. After each epoch the training loss and the weights are checked to
     be finite (one host synchronization an epoch).
+
+    ``rollout_epochs`` more epochs (not in the paper) then fit the multi-step loss
+    :meth:`~pddm_torchrl.models.EnsembleDynamics.rollout_loss` over windows of
+    ``rollout_steps`` consecutive training transitions (:func:`rollout_windows`: rows stored
+    one after the other where each starts at the state the one before ends in, as a collector
+    writes a trajectory), each member rolling its own predictions along the recorded actions.
+    ``augment`` maps every state of a window alike.
 
     Args:
         model (EnsembleDynamics): the ensemble, fitted in place.
@@ -142,15 +151,22 @@ def fit(
             AMX or AVX512-BF16); the weights, the optimizer state and the validation loss stay
             in float32.
             Defaults to ``None`` (float32 throughout).
+        rollout_steps (int): ``K``, the transitions of a window of the multi-step epochs,
+            ``>= 1``. Defaults to ``1``.
+        rollout_epochs (int): passes of the multi-step loss over the windows after the
+            ``epochs``, ``>= 0``. Defaults to ``0`` (the paper's one-step fit only).
 
     Returns:
-        TensorDict of batch size ``[epochs]``: ``"train_loss"`` and ``"validation_loss"``, each
-        ``[epochs, E]`` (one loss per member, in normalized delta units; the validation loss is
-        NaN when ``validation_fraction`` is 0), and ``"dropped_rows"`` (int, non-tensor): the
-        number of transitions dropped for a NaN or infinite entry.
+        TensorDict of batch size ``[epochs + rollout_epochs]``: ``"train_loss"`` and
+        ``"validation_loss"``, each ``[epochs + rollout_epochs, E]`` (one loss per member, in
+        normalized delta units; the multi-step epochs' training loss is the ``K``-step one, every
+        validation loss the one-step loss on the held-out rows, NaN when
+        ``validation_fraction`` is 0), and ``"dropped_rows"`` (int, non-tensor): the number of
+        transitions dropped for a NaN or infinite entry.
 
     Raises:
-        ValueError: if no transition is finite.
+        ValueError: if no transition is finite, or if ``rollout_epochs`` is positive and no
+            window of ``rollout_steps`` consecutive training transitions exists.
         RuntimeError: if the training loss or a weight is not finite after an epoch (the fit
             diverged, e.g. for a learning rate too high); the message names the epoch.
 
@@ -170,10 +186,18 @@ def fit(
     check_positive_int("epochs", epochs)
     check_positive_int("batch_size", batch_size)
     check_in_interval("validation_fraction", validation_fraction, 0.0, 1.0, open_high=True)
+    check_positive_int("rollout_steps", rollout_steps)
+    check_positive_int("rollout_epochs", rollout_epochs, allow_zero=True)
     keys = (*model.in_keys, *model.out_keys)
     device = next(model.parameters()).device
     rows, dropped_rows = _finite_rows(_transitions(data, keys).to(device))
-    train_rows, validation_rows = _split(rows, validation_fraction, generator)
+    train_rows, validation_rows, is_train = _split(rows, validation_fraction, generator)
+    windows = None
+    if rollout_epochs:
+        windows = _training_windows(rows, is_train, rollout_steps, keys)
+        if augment is not None:
+            windows = augment(windows)
+        windows = [windows.get(key) for key in keys]
     if augment is not None:
         train_rows = _transitions(augment(train_rows), keys)
     train = [train_rows.get(key) for key in keys]
@@ -185,23 +209,33 @@ def fit(
     if not warm_start:
         model.reset_parameters()
         optimizer.state.clear()
+    total_epochs = epochs + rollout_epochs
     losses = TensorDict(
         {
-            "train_loss": torch.empty(epochs, model.ensemble_size),
-            "validation_loss": torch.empty(epochs, model.ensemble_size),
+            "train_loss": torch.empty(total_epochs, model.ensemble_size),
+            "validation_loss": torch.empty(total_epochs, model.ensemble_size),
         },
-        batch_size=[epochs],
+        batch_size=[total_epochs],
     )
     losses.set_non_tensor("dropped_rows", dropped_rows)
     # disable=None: no bar where stderr is not a terminal (no redraws in a log file);
     # leave=None: cleared when it ends under another bar (train.py's iterations).
-    bar = tqdm(range(epochs), desc="fit", disable=None if progress else True, leave=None)
+    bar = tqdm(range(total_epochs), desc="fit", disable=None if progress else True, leave=None)
     for epoch in bar:
-        train_loss = train_epoch(model, optimizer, train, batch_size, generator, compute_dtype)
+        one_step = epoch < epochs
+        train_loss = train_epoch(
+            model,
+            optimizer,
+            train if one_step else windows,
+            batch_size,
+            generator,
+            compute_dtype,
+            loss=model.loss if one_step else model.rollout_loss,
+        )
         if not _all_finite([train_loss, *model.parameters()]):
             raise RuntimeError(
-                f"fit diverged in epoch {epoch + 1} of {epochs}: the training loss or a weight "
-                "of the model is not finite (try a lower learning rate)."
+                f"fit diverged in epoch {epoch + 1} of {total_epochs}: the training loss or a "
+                "weight of the model is not finite (try a lower learning rate)."
             )
         losses["train_loss"][epoch] = train_loss
         losses["validation_loss"][epoch] = evaluate(model, validation, batch_size)
@@ -220,6 +254,7 @@ def train_epoch(
     batch_size: int,
     generator: torch.Generator | None = None,
     compute_dtype: torch.dtype | None = None,
+    loss: Callable[..., torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """One pass over ``rows`` in which each member draws its own random minibatches.
 
@@ -227,11 +262,14 @@ def train_epoch(
         model (EnsembleDynamics): the ensemble.
         optimizer (torch.optim.Optimizer): steps all members at once.
         rows (list of Tensor): observation ``[N, D]``, action ``[N, A]``, next observation
-            ``[N, D]``.
+            ``[N, D]``; or windows ``[N, K, D]``, ``[N, K, A]``, ``[N, K, D]`` for
+            ``loss=model.rollout_loss``.
         batch_size (int): rows per member per step (the last step takes the remainder).
         generator (torch.Generator, optional): the source of the orders.
         compute_dtype (torch.dtype, optional): the autocast dtype of the forward pass
             (``None``: float32).
+        loss (callable, optional): the per-member loss of a minibatch, ``[E]``. Defaults to
+            ``model.loss``.
 
     Returns:
         Tensor: shape ``[E]``, each member's loss averaged over the epoch's rows.
@@ -240,13 +278,14 @@ def train_epoch(
     noise = torch.rand(model.ensemble_size, num_rows, generator=generator)
     orders = noise.argsort(dim=1).to(device)
     total = torch.zeros(model.ensemble_size, device=device)
+    loss = model.loss if loss is None else loss
     for indices in orders.split(batch_size, dim=1):
         with torch.autocast(device.type, dtype=compute_dtype, enabled=compute_dtype is not None):
-            loss = model.loss(*(tensor[indices] for tensor in rows))
+            batch_loss = loss(*(tensor[indices] for tensor in rows))
         optimizer.zero_grad(set_to_none=True)
-        loss.sum().backward()
+        batch_loss.sum().backward()
         optimizer.step()
-        total += loss.detach() * indices.shape[1]
+        total += batch_loss.detach() * indices.shape[1]
     return total / num_rows
 
 
@@ -317,8 +356,54 @@ def _all_finite(tensors: Iterable[torch.Tensor]) -> bool:
 
 def _split(
     rows: TensorDict, validation_fraction: float, generator: torch.Generator | None
-) -> tuple[TensorDict, TensorDict]:
-    """A random split into training and validation rows; at least one training row."""
+) -> tuple[TensorDict, TensorDict, torch.Tensor]:
+    """A random split into training and validation rows (at least one training row), and the
+    mask ``[N]`` of the training rows."""
     num_validation = min(int(round(validation_fraction * rows.shape[0])), rows.shape[0] - 1)
     order = torch.randperm(rows.shape[0], generator=generator).to(rows.device)
-    return rows[order[num_validation:]], rows[order[:num_validation]]
+    is_train = torch.ones(rows.shape[0], dtype=torch.bool, device=rows.device)
+    is_train[order[:num_validation]] = False
+    return rows[order[num_validation:]], rows[order[:num_validation]], is_train
+
+
+def rollout_windows(
+    observation: torch.Tensor, next_observation: torch.Tensor, steps: int
+) -> torch.Tensor:
+    """The windows of ``steps`` consecutive transitions among rows stored in order, as row
+    indices ``[W, steps]``: row ``i + 1`` continues row ``i`` when its observation is row
+    ``i``'s next observation (a reset, or another trajectory, starts elsewhere).
+
+    Args:
+        observation (Tensor): ``[N, D]``.
+        next_observation (Tensor): ``[N, D]``.
+        steps (int): transitions per window, ``>= 1``.
+
+    Examples:
+        >>> import torch
+        >>> states = torch.tensor([[0.0], [1.0], [2.0], [9.0], [3.0]])  # reset after 2
+        >>> rollout_windows(states[:-1], states[1:], 2)  # rows 0-1 chain; row 2 ends at 9
+        tensor([[0, 1],
+                [1, 2]])
+    """
+    continues = (observation[1:] == next_observation[:-1]).all(-1)
+    breaks = torch.cat([continues.new_zeros(1, dtype=torch.long), (~continues).long().cumsum(0)])
+    starts = torch.arange(observation.shape[0] - steps + 1, device=observation.device)
+    chained = breaks[starts + steps - 1] == breaks[starts]
+    return starts[chained].unsqueeze(1) + torch.arange(steps, device=observation.device)
+
+
+def _training_windows(
+    rows: TensorDict, is_train: torch.Tensor, steps: int, keys: tuple[NestedKey, ...]
+) -> TensorDict:
+    """The :func:`rollout_windows` of ``rows`` made of training rows only, ``TensorDict[W]``
+    whose entries are ``[W, steps, ...]``."""
+    observation_key, _, next_observation_key = keys
+    windows = rollout_windows(rows.get(observation_key), rows.get(next_observation_key), steps)
+    windows = windows[is_train[windows].all(-1)]
+    if windows.shape[0] == 0:
+        raise ValueError(
+            f"rollout_epochs needs windows of rollout_steps={steps} consecutive training "
+            f"transitions (each starting where the one before ends); the {rows.shape[0]} rows "
+            "hold none. Fit on trajectories stored in order, or use a smaller rollout_steps."
+        )
+    return TensorDict({key: rows.get(key)[windows] for key in keys}, batch_size=windows.shape[:1])
