@@ -380,10 +380,12 @@ def rollout_windows(
 
     Examples:
         >>> import torch
-        >>> states = torch.tensor([[0.0], [1.0], [2.0], [9.0], [3.0]])  # reset after 2
-        >>> rollout_windows(states[:-1], states[1:], 2)  # rows 0-1 chain; row 2 ends at 9
+        >>> observation = torch.tensor([[0.0], [1.0], [5.0], [6.0], [7.0]])  # a reset at row 2
+        >>> next_observation = observation + 1
+        >>> rollout_windows(observation, next_observation, 2)  # none across rows 1-2
         tensor([[0, 1],
-                [1, 2]])
+                [2, 3],
+                [3, 4]])
     """
     continues = (observation[1:] == next_observation[:-1]).all(-1)
     breaks = torch.cat([continues.new_zeros(1, dtype=torch.long), (~continues).long().cumsum(0)])
