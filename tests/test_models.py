@@ -723,6 +723,7 @@ def test_rollout_windows_chain_the_rows_of_each_trajectory():
     torch.testing.assert_close(observation[windows[:, 1:]], next_observation[windows[:, :-1]])
     assert rollout_windows(observation, next_observation, 1).shape == (24, 1)
     assert rollout_windows(observation, next_observation, 7).shape == (0, 7)
+    assert rollout_windows(observation[:3], next_observation[:3], 7).shape == (0, 7)
 
 
 def test_rollout_loss_of_one_step_is_the_loss():

@@ -389,7 +389,7 @@ def rollout_windows(
     """
     continues = (observation[1:] == next_observation[:-1]).all(-1)
     breaks = torch.cat([continues.new_zeros(1, dtype=torch.long), (~continues).long().cumsum(0)])
-    starts = torch.arange(observation.shape[0] - steps + 1, device=observation.device)
+    starts = torch.arange(max(observation.shape[0] - steps + 1, 0), device=observation.device)
     chained = breaks[starts + steps - 1] == breaks[starts]
     return starts[chained].unsqueeze(1) + torch.arange(steps, device=observation.device)
 
