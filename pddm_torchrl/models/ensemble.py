@@ -10,7 +10,7 @@ float32 inference with fixed weights (a planner builds one a control step).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import torch
@@ -223,10 +223,20 @@ class _EnsembleInterface(TensorDictModuleBase):
         Returns:
             Tensor: the next observation, shape ``[E, *B, D]``.
         """
+        return self._in_model_frame(self._predict_members, observation, action)
+
+    def _in_model_frame(
+        self,
+        step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        observation: torch.Tensor,
+        action: torch.Tensor,
+    ) -> torch.Tensor:
+        """``step(observation, action)`` taken in the frame each state chooses and its
+        prediction restored (``step`` itself without a ``frame``)."""
         if self.frame is None:
-            return self._predict_members(observation, action)
+            return step(observation, action)
         canonical, frame = self.frame.canonicalize(observation)
-        return self.frame.restore(self._predict_members(canonical, action), frame)
+        return self.frame.restore(step(canonical, action), frame)
 
     def _predict_members(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """:meth:`predict` in the frame the observation is written in: the rank rule."""
@@ -643,16 +653,8 @@ class EnsembleDynamics(_EnsembleInterface):
             action.unbind(-2), next_observation.unbind(-2), strict=True
         ):
             losses.append(self.loss(state, step_action, step_next))
-            state = self._member_step(state, step_action)
+            state = self._in_model_frame(self._predict, state, step_action)
         return torch.stack(losses).mean(0)
-
-    def _member_step(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """One predicted step of each member from its own state, in and out of the model's
-        frame: observation ``[E or 1, *B, D]``, action ``[E or 1, *B, A]`` -> ``[E, *B, D]``."""
-        if self.frame is None:
-            return self._predict(observation, action)
-        canonical, frame = self.frame.canonicalize(observation)
-        return self.frame.restore(self._predict(canonical, action), frame)
 
 
 def _entry(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
