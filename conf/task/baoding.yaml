@@ -15,6 +15,11 @@ epochs: 40  # E
 # At 0.9 the planner dropped the balls as fast as random actions; 0.3 learned to hold them
 # (docs/results.md, "Baoding learning").
 noise_std: 0.3
+# Not the paper's eq. 3-4 (which filter the noise): the original code's filter of the noised
+# actions, from the last executed action. On the same models it turned the balls further and
+# dropped them less, and in closed loop it raised turn90 and turn180 for seeds 0 and 1
+# (docs/results.md, "The original's action filter in closed loop").
+filter: action
 num_envs: 6  # envs batched into one planner call (R must be a multiple)
 # Seed data, not in the paper: the original code's random rollouts, a random walk of the joint
 # targets (pddm_torchrl/policies.py): 100 train + 50 validation rollouts of 30 steps, steps of 0.05-0.15 held 2.
