@@ -8,7 +8,10 @@ rollout_length: 100  # T
 horizon: 7  # H
 num_samples: 700  # N
 gamma: 20
-beta: 0.7
+# Not Table 1's 0.7: the original code's baoding value. With the action filter below it raised
+# seed 0's mean turn90 and turn180 over iterations 11-27 (docs/results.md, "Beta 0.6 with the
+# action filter in closed loop").
+beta: 0.6
 ensemble_size: 3  # M
 epochs: 40  # E
 # Not in the paper (the original code used 0.9): MPPI's noise std in normalized action units.
