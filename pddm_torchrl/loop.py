@@ -368,9 +368,11 @@ def episode_outcomes(batch: TensorDictBase, reward: TaskReward) -> list[dict]:
     Each record holds ``"reward"`` (the return), ``"length"``, ``"success"``
     (``reward.episode_success``), ``"dropped"`` (a termination) and the task's measures
     (``reward.episode_measures``, taken over the episode's observations from its first one on,
-    ``docs/tasks.md``), and ``"goal"`` where ``reward.episode_goal`` names the episode's goal
-    (the cube). :func:`episode_metrics` averages them; ``recipes/evaluate.py`` also writes them
-    as they are, so two settings can be compared episode by episode on the same resets.
+    ``docs/tasks.md``), ``"goal"`` where ``reward.episode_goal`` names the episode's goal
+    (the cube) and ``"drop"`` where the episode ended in one (``reward.episode_drop``: its step
+    and, for baoding, which ball fell and where). :func:`episode_metrics` averages all but the
+    goal and the drop; ``recipes/evaluate.py`` also writes them as they are, so two settings
+    can be compared episode by episode on the same resets.
 
     Examples:
         >>> import torch
@@ -398,6 +400,7 @@ def episode_outcomes(batch: TensorDictBase, reward: TaskReward) -> list[dict]:
         observations = torch.cat([episode["observation"][:1], episode["next", "observation"]])
         started = torch.cat([torch.zeros_like(terminated[:1]), terminated])
         goal = reward.episode_goal(observations)
+        drop = reward.episode_drop(observations, started)
         outcomes.append(
             {
                 "reward": float(episode["next", "reward"].sum()),
@@ -406,6 +409,7 @@ def episode_outcomes(batch: TensorDictBase, reward: TaskReward) -> list[dict]:
                 "dropped": bool(terminated.any()),
                 **reward.episode_measures(observations, started),
                 **({"goal": goal} if goal is not None else {}),
+                **({"drop": drop} if drop is not None else {}),
             }
         )
     return outcomes
@@ -442,7 +446,7 @@ def summarize_episodes(outcomes: list[dict]) -> dict[str, float]:
     if not outcomes:
         return {"episodes": 0, **dict.fromkeys(sorted(_AVERAGES), math.nan)}
     recorded = dict.fromkeys(key for outcome in outcomes for key in outcome)
-    names = [name for name in recorded if name not in {*_AVERAGES.values(), "goal"}]
+    names = [name for name in recorded if name not in {*_AVERAGES.values(), "goal", "drop"}]
 
     def mean(key: str, episodes: list[dict]) -> float:
         return sum(float(episode[key]) for episode in episodes) / len(episodes)

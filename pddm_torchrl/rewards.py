@@ -154,6 +154,31 @@ class TaskReward(TensorDictModuleBase):
         """
         return None
 
+    def episode_drop(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict | None:
+        """Where one episode ended in a drop: ``None`` for an episode without one, else
+        ``{"step": k}`` with ``k`` the index of the first terminated observation (``k >= 1`` for
+        the observations of :func:`~pddm_torchrl.loop.episode_outcomes`, which start with the
+        reset's). Tasks add what their drop looks like (:class:`BaodingReward`: which ball fell).
+
+        Args:
+            next_observations (Tensor): the episode's observations, shape ``[T, layout.dim]``
+                with ``T >= 1``.
+            terminated (Tensor): bool, shape ``[T]`` or ``[T, 1]``.
+
+        Examples:
+            >>> import torch
+            >>> terminated = torch.tensor([False, False, True])
+            >>> ValveReward().episode_drop(torch.zeros(3, 21), terminated)
+            {'step': 2}
+            >>> ValveReward().episode_drop(torch.zeros(3, 21), torch.zeros(3, dtype=torch.bool))
+        """
+        terminated = self._episode_terminated(next_observations, terminated)
+        if not terminated.any():
+            return None
+        return {"step": int(terminated.int().argmax())}
+
     def _episode_terminated(
         self, next_observations: torch.Tensor, terminated: torch.Tensor
     ) -> torch.Tensor:
@@ -510,6 +535,39 @@ class BaodingReward(TaskReward):
             "rotation": float(running[-1]),
             "turn90": float(reached >= 90.0),
             "turn180": float(reached >= 180.0),
+        }
+
+    def episode_drop(
+        self, next_observations: torch.Tensor, terminated: torch.Tensor
+    ) -> dict | None:
+        """The base record (``"step"``, :meth:`TaskReward.episode_drop`) and what fell.
+
+        - ``"balls"``: the balls below :attr:`drop_height` at the drop (``[1]``, ``[2]`` or
+          ``[1, 2]``);
+        - ``"held_positions"``, ``"drop_positions"``: both balls' centres (m, world frame;
+          rows ball 1 and ball 2), at the last observation before the drop (the drop's own
+          if it is the first) and at the drop: the step between them is the way a ball left.
+
+        Examples:
+            >>> import torch
+            >>> observations = torch.zeros(2, 40)
+            >>> observations[:, [26, 32]] = 0.17  # both balls held ...
+            >>> observations[1, 32] = 0.05  # ... then ball 2 falls
+            >>> record = BaodingReward().episode_drop(observations, torch.tensor([False, True]))
+            >>> record["step"], record["balls"]
+            (1, [2])
+        """
+        record = super().episode_drop(next_observations, terminated)
+        if record is None:
+            return None
+        step = record["step"]
+        positions = self.ball_positions(next_observations[[max(step - 1, 0), step]])
+        fallen = positions[1, :, 2] < self.drop_height
+        return {
+            **record,
+            "balls": [ball + 1 for ball in torch.nonzero(fallen).flatten().tolist()],
+            "held_positions": positions[0].tolist(),
+            "drop_positions": positions[1].tolist(),
         }
 
 

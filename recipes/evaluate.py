@@ -16,8 +16,9 @@ time (baoding ``direction=cw`` turns the targets clockwise), so the same model i
 without training; ``planner`` entries replace the run's planner settings (precision, samples,
 noise). Prints the success rate and writes the metrics to
 ``<run_dir>/evaluation/<task>_<options>_T<length>_E<episodes>_seed<seed>.json`` (the averages,
-then under ``"per_episode"`` each episode's return, length, success, drop, measures and goal, in
-order: an evaluation seed fixes the resets, so two settings compare episode by episode) and,
+then under ``"per_episode"`` each episode's return, length, success, drop, measures, goal and, after
+a drop, where it happened (``"drop"``: its step; baoding: which ball fell and the balls' centres),
+in order: an evaluation seed fixes the resets, so two settings compare episode by episode) and,
 with ``video=true``, an mp4 of the first episode beside it.
 """
 

@@ -242,6 +242,8 @@ def test_episode_outcomes_hold_one_record_per_episode_in_order():
         ("down_45", 3, False, False),
     ]
     assert [o["goal_reached"] for o in outcomes] == [1.0, 0.0]
+    # the reset's observation is step 0: the drop came with the second transition
+    assert [o.get("drop") for o in outcomes] == [{"step": 2}, None]
     assert summarize_episodes(outcomes) == episode_metrics(batch, CubeReward())
     assert summarize_episodes([])["episodes"] == 0
 

@@ -101,6 +101,20 @@ def test_one_step_episode():
     assert reward.episode_measures(observations, no_drop(1))["rotation"] == 0.0
 
 
+def test_baoding_drop_record_names_the_fallen_ball_and_where_it_left():
+    observations = baoding_episode(torch.linspace(0.0, 30.0, 6))
+    observations[4, 24:27] += torch.tensor([0.01, -0.02, 0.0])  # ball 1 slips towards -y ...
+    observations[5, 24:27] = torch.tensor([0.0, -0.25, 0.05])  # ... and falls off the wrist
+    terminated = BaodingReward().dropped(observations)
+    record = BaodingReward().episode_drop(observations, terminated)
+    assert (record["step"], record["balls"]) == (5, [1])
+    torch.testing.assert_close(
+        torch.tensor(record["held_positions"]), observations[4, [24, 25, 26, 30, 31, 32]].view(2, 3)
+    )
+    assert record["drop_positions"][0] == pytest.approx([0.0, -0.25, 0.05])
+    assert BaodingReward().episode_drop(observations[:5], no_drop(5)) is None
+
+
 def test_baoding_original_score_is_the_xy_distances_over_the_last_5_steps():
     observations = baoding_episode(torch.full((7,), -120.0), target_step_degrees=0.0)
     observations[:, 24:26] = observations[:, 36:38]  # balls at their targets

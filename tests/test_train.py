@@ -236,6 +236,7 @@ def test_evaluate_reloads_a_run_and_writes_a_video(tmp_path):
     episodes = metrics["per_episode"]
     assert len(episodes) == metrics["episodes"] == 2
     assert all({"reward", "length", "success", "dropped", "turn90"} <= set(e) for e in episodes)
+    assert all(("drop" in e) == e["dropped"] for e in episodes)  # a drop record for each drop
     assert metrics["episode_length"] == sum(e["length"] for e in episodes) / 2
     assert metrics["drop_rate"] == sum(e["dropped"] for e in episodes) / 2
 
