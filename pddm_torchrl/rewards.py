@@ -403,9 +403,13 @@ class BaodingReward(TaskReward):
         targets = torch.cat([targets_xy, heights], dim=-1)
         return torch.linalg.vector_norm(self.ball_positions(next_observation) - targets, dim=-1)
 
+    def balls_dropped(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Whether each ball's centre is below :attr:`drop_height`, bool of shape ``[*B, 2]``."""
+        return self.ball_positions(next_observation)[..., 2] < self.drop_height
+
     def dropped(self, next_observation: torch.Tensor) -> torch.Tensor:
         """Whether a ball's centre is below :attr:`drop_height`, bool of shape ``[*B]``."""
-        return (self.ball_positions(next_observation)[..., 2] < self.drop_height).any(-1)
+        return self.balls_dropped(next_observation).any(-1)
 
     def _compute(
         self, next_observation: torch.Tensor, action: torch.Tensor
@@ -562,7 +566,7 @@ class BaodingReward(TaskReward):
             return None
         step = record["step"]
         positions = self.ball_positions(next_observations[[max(step - 1, 0), step]])
-        fallen = positions[1, :, 2] < self.drop_height
+        fallen = self.balls_dropped(next_observations[step])
         return {
             **record,
             "balls": [ball + 1 for ball in torch.nonzero(fallen).flatten().tolist()],
