@@ -7,7 +7,10 @@ rollouts_per_iteration: 20  # R
 rollout_length: 200  # T
 horizon: 7  # H
 num_samples: 200  # N
-gamma: 10  # Table 1; planner.gamma=5 holds >= 80% success here (docs/results.md)
+# Not Table 1's 10: at noise std 0.3, gamma 5 held the valve at the goal more often, in
+# closed loop (seeds 0 and 1: mean success over iterations 21-30 0.835 / 0.85 against 0.72 /
+# 0.68) and on the final models (docs/results.md, "Valve learning" and History).
+gamma: 5
 beta: 0.6
 ensemble_size: 3  # M
 epochs: 40  # E
